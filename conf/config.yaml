@@ -1,0 +1,14 @@
+# bench: `python -m bench model=afa data=minimal`. Groups are overridden by name (model=prednet),
+# keys by path (model.num_gu=4, trainer.max_epochs=5). SPEC.md lists every key.
+defaults:
+  - data: minimal
+  - model: afa
+  - trainer: default
+  - optim: adam
+  - eval: default
+  - tracking: local
+  - _self_
+
+seed: 0        # data generation, initialisation and shuffling
+force: false   # rerun a configuration that already has a FINISHED run
+threads: null  # torch threads per run; null leaves torch's default (all cores)

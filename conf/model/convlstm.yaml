@@ -1,0 +1,8 @@
+# Stacked ConvLSTM next-frame predictor (Shi et al. 2015), trained on pixel MSE.
+_target_: models.convlstm.ConvLSTMPredictor
+channels: 1
+hidden_sizes: [32, 32]
+kernel_size: 3
+action: none      # none (action-blind) | concat (tiled action on every layer's input)
+height: ${data.height}
+width: ${data.width}

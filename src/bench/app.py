@@ -1,0 +1,205 @@
+"""`python -m bench`: compose the config, train, evaluate, log to MLflow, print the results."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import lightning as L
+import torch
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import instantiate
+from mlflow.tracking import MlflowClient
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.flop_counter import FlopCounterMode
+
+from bench import figures
+from bench.errors import ConfigError
+from bench.metrics import Evaluation
+from bench.task import PredictionTask
+from bench.tracking import RunLogger, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, ui_command
+
+log = logging.getLogger("bench")
+
+
+def config_dir() -> str:
+    """conf/ at the repository root (source or editable install), else the copy in the wheel."""
+    here = Path(__file__).resolve().parent
+    checkout = here.parents[1] / "conf"
+    return str(checkout if (checkout / "config.yaml").is_file() else here / "conf")
+
+
+def build(group: str, node: DictConfig, **kwargs):
+    """instantiate(node), with a component's ValueError turned into a one-line ConfigError."""
+    try:
+        return instantiate(node, **kwargs)
+    except Exception as error:
+        cause = error.__cause__ or error
+        if isinstance(cause, (ValueError, TypeError)):
+            raise ConfigError.from_component(group, cause) from error
+        raise
+
+
+def check_settings(cfg: DictConfig, datamodule, model) -> None:
+    """Harness-level settings that involve more than one component."""
+    seq_len = datamodule.seq_len
+    if not 1 <= cfg.eval.context < seq_len:
+        raise ConfigError(f"eval.context={cfg.eval.context} must be at least 1 and below data.seq_len={seq_len}: lower eval.context")
+    if cfg.eval.horizon < 1 or cfg.eval.context + cfg.eval.horizon > seq_len:
+        raise ConfigError(
+            f"eval.horizon={cfg.eval.horizon} needs 1 <= horizon and data.seq_len >= eval.context + eval.horizon "
+            f"({cfg.eval.context} + {cfg.eval.horizon} > {seq_len}): lower eval.horizon or raise data.seq_len"
+        )
+    if not cfg.optim.lr > 0:
+        raise ConfigError(f"optim.lr={cfg.optim.lr} is invalid: use a positive learning rate such as 0.001")
+    channels = getattr(model, "channels", None)  # models without inputs of their own (copy-last) have none
+    if channels is not None and channels != datamodule.channels:
+        key = "model.stack_sizes[0]" if hasattr(model, "stack_sizes") else "model.channels"
+        raise ConfigError(f"{key}={channels} must equal the data's channel count ({datamodule.channels}): set {key}={datamodule.channels}")
+
+
+class TrainThroughput(L.Callback):
+    """Sequences per second over training batches only (forward, backward, optimizer)."""
+
+    def __init__(self):
+        self.seconds, self.sequences = 0.0, 0
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        self._start = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+        self.seconds += time.perf_counter() - self._start
+        self.sequences += len(batch["frames"])
+
+    @property
+    def per_second(self) -> float:
+        return self.sequences / self.seconds if self.seconds else 0.0
+
+
+@torch.no_grad()
+def flops_per_frame(model, batch: dict) -> float:
+    frames, actions = batch["frames"], batch["actions"]
+    counter = FlopCounterMode(display=False)
+    with counter:
+        model(frames, actions)
+    return counter.get_total_flops() / (frames.shape[0] * frames.shape[1])
+
+
+def choice(group: str) -> str:
+    return HydraConfig.get().runtime.choices.get(group, "?") if HydraConfig.initialized() else "?"
+
+
+def train(cfg: DictConfig) -> dict[str, float]:
+    """One run: returns the logged scalars. Raises ConfigError before anything is written."""
+    uri = cfg.tracking.uri
+    check_uri(uri)
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg.threads))
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    datamodule = build("data", cfg.data)
+    try:
+        datamodule.setup()
+    except ValueError as error:
+        raise ConfigError.from_component("data", error) from error
+    model = build("model", cfg.model, action_dim=datamodule.action_dim)
+    check_settings(cfg, datamodule, model)
+    evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets)
+    task = PredictionTask(model, instantiate(cfg.optim), evaluation)
+
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = ensure_experiment(uri, cfg.tracking.experiment)
+    tags = {
+        "model": choice("model"),
+        "data": choice("data"),
+        "seed": str(cfg.seed),
+        "config_hash": config_hash(cfg),
+        "git_sha": git_sha(),
+        "data_hash": datamodule.data_hash,
+    }
+    run = client.create_run(experiment_id, run_name=f"{tags['model']}-{tags['data']}-s{cfg.seed}", tags=tags)
+    run_id = run.info.run_id
+    log.info("MLflow run %s (experiment %s)", run_id, cfg.tracking.experiment)
+    try:
+        scalars = fit_and_evaluate(cfg, datamodule, task, client, run_id)
+    except KeyboardInterrupt:
+        client.set_terminated(run_id, "KILLED")
+        raise
+    except BaseException:
+        client.set_terminated(run_id, "FAILED")
+        raise
+    client.set_terminated(run_id, "FINISHED")
+    print_results(scalars, tags, uri)
+    return scalars
+
+
+def fit_and_evaluate(cfg: DictConfig, datamodule, task: PredictionTask, client: MlflowClient, run_id: str) -> dict[str, float]:
+    logger = RunLogger(tracking_uri=cfg.tracking.uri, run_id=run_id)
+    log_config(client, run_id, cfg)
+    throughput = TrainThroughput()
+    trainer = build("trainer", cfg.trainer, logger=logger, callbacks=[throughput])
+
+    started = time.perf_counter()
+    trainable = any(p.requires_grad for p in task.model.parameters())
+    if trainable:  # copy-last has nothing to train
+        trainer.fit(task, datamodule=datamodule)
+    train_seconds = time.perf_counter() - started
+    task.eval()
+    trainer.test(task, datamodule=datamodule, verbose=False)
+    scalars, curves = task.results
+    scalars.update(
+        {
+            "params": float(sum(p.numel() for p in task.model.parameters())),
+            "flops_per_frame": flops_per_frame(task.model, next(iter(datamodule.test_dataloader()))),
+            "perf/train_seq_per_s": throughput.per_second,
+            "train_time_s": train_seconds,
+        }
+    )
+    log_results(client, run_id, scalars, curves)
+    log_artifacts(client, run_id, task.model, datamodule, curves)
+    return scalars
+
+
+def log_artifacts(client: MlflowClient, run_id: str, model, datamodule, curves: dict[str, list[float]]) -> None:
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    table = pd.DataFrame({"t": range(1, len(curves["test/mse_t"]) + 1), "mse": curves["test/mse_t"], "copylast_mse": curves["baseline/copylast_mse_t"]})
+    client.log_text(run_id, table.to_csv(index=False), "curves/mse_t.csv")
+    rollout = pd.DataFrame({"h": range(1, len(curves["rollout/mse_h"]) + 1), "mse": curves["rollout/mse_h"]})
+    client.log_text(run_id, rollout.to_csv(index=False), "curves/rollout_mse_h.csv")
+    examples = datamodule.example_sequences()
+    for name, figure in (
+        ("curves/error_curves.png", figures.error_curves(curves)),
+        ("frames/predictions.png", figures.prediction_strips(model, examples)),
+        ("frames/units.png", figures.unit_outputs(model, next(iter(examples.values())), step=min(3, datamodule.seq_len - 1))),
+    ):
+        if figure is not None:
+            client.log_figure(run_id, figure, name)
+            plt.close(figure)
+
+
+def print_results(scalars: dict[str, float], tags: dict[str, str], uri: str) -> None:
+    names = [
+        "test/mse", "baseline/copylast_mse", "test/mae", "test/psnr", "test/ssim", "rollout/mse",
+        "cf/mse", "cf/sensitivity", "test/mse_wrap", "params", "perf/train_seq_per_s", "train_time_s",
+    ]  # fmt: skip
+    width = max(map(len, names))
+    lines = [f"results: model={tags['model']} data={tags['data']} seed={tags['seed']} config_hash={tags['config_hash']}"]
+    lines += [f"  {name:<{width}}  {scalars[name]:.6g}" for name in names if name in scalars]
+    lines.append(f"view it: {ui_command(uri)}")
+    print("\n".join(lines), flush=True)
+
+
+@hydra.main(version_base="1.3", config_path=config_dir(), config_name="config")
+def main(cfg: DictConfig) -> float | None:
+    try:
+        return train(cfg)["test/mse"]
+    except ConfigError as error:
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        print(f"error: {error}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None

@@ -1,0 +1,75 @@
+"""Figures logged with every run: predicted vs true frames, per-step error curves, unit outputs."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+
+
+def _show(axis, image, title: str | None = None) -> None:
+    axis.imshow(image, cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
+    axis.set_xticks([])
+    axis.set_yticks([])
+    if title:
+        axis.set_title(title, fontsize=8)
+
+
+@torch.no_grad()
+def prediction_strips(model, examples: dict[str, dict]):
+    """Paper Fig. 2-5 (and 9-10): per example, a row of true frames over a row of predictions."""
+    rows = [(name, kind) for name in examples for kind in ("true", "predicted")]
+    columns = max(len(example["steps"]) for example in examples.values())
+    figure, axes = plt.subplots(len(rows), columns, figsize=(1.4 * columns, 1.2 * len(rows)), squeeze=False)
+    for name, example in examples.items():
+        predictions = model(example["frames"][None], example["actions"][None])[0]
+        for kind, frames in (("true", example["frames"]), ("predicted", predictions)):
+            row = rows.index((name, kind))
+            for column, (step, label) in enumerate(zip(example["steps"], example["labels"])):
+                _show(axes[row, column], frames[step].mean(0).clamp(0, 1), label if row % 2 == 0 else None)
+            axes[row, 0].set_ylabel(f"{name}\n{kind}", fontsize=8)
+            for column in range(len(example["steps"]), columns):
+                axes[row, column].axis("off")
+    figure.tight_layout()
+    return figure
+
+
+def error_curves(curves: dict[str, list[float]]):
+    """One-step error per t against copy-last, and the closed-loop error per horizon step."""
+    figure, (one_step, rollout) = plt.subplots(1, 2, figsize=(9, 3.2))
+    steps = range(1, len(curves["test/mse_t"]) + 1)
+    one_step.plot(steps, curves["test/mse_t"], marker="o", label="model")
+    one_step.plot(steps, curves["baseline/copylast_mse_t"], marker="s", linestyle="--", label="copy-last")
+    one_step.set(xlabel="t", ylabel="one-step MSE", title="test/mse_t", yscale="log")
+    one_step.legend()
+    horizon = range(1, len(curves["rollout/mse_h"]) + 1)
+    rollout.plot(horizon, curves["rollout/mse_h"], marker="o")
+    rollout.set(xlabel="h (steps on own predictions)", ylabel="MSE", title="rollout/mse_h", yscale="log")
+    figure.tight_layout()
+    return figure
+
+
+@torch.no_grad()
+def unit_outputs(model, example: dict, step: int):
+    """Paper Fig. 6-7: each generative unit's output and their modulated mix, per layer.
+
+    Shows the channel mean of each unit of every layer at `step`, for a model whose `run`
+    returns states with `units` (the PredNet family); returns None for other models.
+    """
+    if not hasattr(model, "run"):
+        return None
+    _, _, states = model.run(example["frames"][None], example["actions"][None])
+    state = states[step]
+    layers = len(state["units"])
+    units = state["units"][0].shape[1]
+    figure, axes = plt.subplots(layers, units + 1, figsize=(1.8 * (units + 1), 1.6 * layers), squeeze=False)
+    for layer in range(layers):
+        maps = [state["units"][layer][0, unit].mean(0) for unit in range(units)] + [state["R"][layer][0].mean(0)]
+        low, high = min(m.min() for m in maps), max(m.max() for m in maps)
+        for column, image in enumerate(maps):
+            title = f"GU {column + 1}, layer {layer}" if column < units else f"mix R, layer {layer}"
+            _show(axes[layer, column], (image - low) / (high - low + 1e-8), title)
+    figure.tight_layout()
+    return figure

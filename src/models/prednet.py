@@ -1,0 +1,186 @@
+"""PredNet (Lotter, Kreiman & Cox 2016), written from the paper's equations.
+
+Per time step t, top layer first (generative pass), then bottom-up (discriminative pass):
+
+    R_l^t  = ConvLSTM(E_l^{t-1}, R_l^{t-1}, Upsample(R_{l+1}^t))
+    Â_l^t  = ReLU(Conv(R_l^t))                  (clipped at pixel_max on layer 0)
+    A_0^t  = x_t
+    E_l^t  = [ReLU(A_l^t - Â_l^t); ReLU(Â_l^t - A_l^t)]
+    A_{l+1}^t = MaxPool(ReLU(Conv(E_l^t)))
+
+Â_0^t is the prediction x̂_t of x_t: it is made from R^t, which has seen x_0..x_{t-1} only (x_t
+enters through E^t, after Â^t is fixed). The ConvLSTM gates are hard sigmoids, its cell and
+output nonlinearities tanh, kernels 3 x 3, as in the reference code.
+
+The loss is the weighted mean of E^p over layers and time: `layer_loss_weights` [1, 0, ...] is
+L_0, [1, 0.1, ...] is L_all; time weight 0 at t = 0 and 1 after. Lotter et al. use p = 1 (mean
+of E, an L1 loss on layer 0). The default here is p = 2 (on layer 0, half the pixel MSE): on the
+minimal world's one-pixel frames AFA-PredNet reached test MSE 0.0011 after 400 Adam steps with
+p = 2 and was still at 0.0055 after 600 with p = 1.
+
+Action conditioning enters through two hooks that this class leaves neutral and its subclasses
+fill: `unit_weights` (AFA-PredNet weights several ConvLSTM units per layer by an MLP of the
+action) and `cell_extra_input` (action-concat feeds the tiled action to each ConvLSTM). The
+action used for x̂_t is a_{t-1}: the command that produced x_t from x_{t-1}.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+def hard_sigmoid(x: Tensor) -> Tensor:
+    """Keras' hard sigmoid, as in the reference PredNet: clip(0.2 x + 0.5, 0, 1)."""
+    return (0.2 * x + 0.5).clamp(0.0, 1.0)
+
+
+class PredNet(nn.Module):
+    """PredNet on frames [B, T, C, H, W] in [0, 1]; returns predictions of the same shape."""
+
+    num_units = 1  # ConvLSTM units per layer; AFA-PredNet has num_gu
+
+    def __init__(
+        self,
+        stack_sizes: list[int] = (1, 16),
+        r_stack_sizes: list[int] = (16, 16),
+        layer_loss_weights: list[float] | None = None,
+        error_power: int = 2,
+        kernel_size: int = 3,
+        pixel_max: float = 1.0,
+        action_dim: int = 0,
+        height: int | None = None,
+        width: int | None = None,
+    ):
+        super().__init__()
+        stack_sizes, r_stack_sizes = list(stack_sizes), list(r_stack_sizes)
+        if len(stack_sizes) != len(r_stack_sizes):
+            raise ValueError(
+                f"stack_sizes={stack_sizes} and r_stack_sizes={r_stack_sizes} differ in length: give one entry per layer in each"
+            )
+        if min(stack_sizes + r_stack_sizes) < 1:
+            raise ValueError(f"stack_sizes={stack_sizes}, r_stack_sizes={r_stack_sizes}: every channel count must be at least 1")
+        self.num_layers = len(stack_sizes)
+        weights = layer_loss_weights if layer_loss_weights is not None else [1.0] + [0.0] * (self.num_layers - 1)
+        if error_power not in (1, 2):
+            raise ValueError(f"error_power={error_power} is invalid: use 1 (mean of E, Lotter et al.) or 2 (mean of E squared)")
+        if len(weights) != self.num_layers:
+            raise ValueError(f"layer_loss_weights={list(weights)} needs {self.num_layers} entries, one per layer")
+        factor = 2 ** (self.num_layers - 1)
+        for name, size in (("height", height), ("width", width)):
+            if size is not None and size % factor:
+                raise ValueError(
+                    f"{name}={size} does not divide by 2^(layers-1) = {factor} for {self.num_layers} layers: "
+                    f"use a multiple of {factor} or fewer layers"
+                )
+        self.stack_sizes, self.r_stack_sizes = stack_sizes, r_stack_sizes
+        self.channels = stack_sizes[0]
+        self.pixel_max, self.action_dim = pixel_max, action_dim
+        self.error_power = error_power
+        self.register_buffer("layer_loss_weights", torch.tensor(weights, dtype=torch.float32), persistent=False)
+        pad = kernel_size // 2
+        self.cells = nn.ModuleList()  # one conv for all gates of all units of a layer
+        self.ahat_convs = nn.ModuleList()
+        self.a_convs = nn.ModuleList()
+        for layer in range(self.num_layers):
+            in_channels = 2 * stack_sizes[layer] + r_stack_sizes[layer] + self.cell_extra_channels()
+            if layer < self.num_layers - 1:
+                in_channels += r_stack_sizes[layer + 1]
+            self.cells.append(nn.Conv2d(in_channels, 4 * self.num_units * r_stack_sizes[layer], kernel_size, padding=pad))
+            self.ahat_convs.append(nn.Conv2d(r_stack_sizes[layer], stack_sizes[layer], kernel_size, padding=pad))
+            if layer < self.num_layers - 1:
+                self.a_convs.append(nn.Conv2d(2 * stack_sizes[layer], stack_sizes[layer + 1], kernel_size, padding=pad))
+        for conv in (*self.cells, *self.ahat_convs, *self.a_convs):
+            # The reference code's (Keras) initialisation. With PyTorch's default (biases of either
+            # sign) a sparse frame such as the minimal world's puts every pixel of Â_0 below zero
+            # from the first step: its ReLU is dead and the model predicts a blank frame forever.
+            nn.init.xavier_uniform_(conv.weight)
+            nn.init.zeros_(conv.bias)
+
+    # Hooks for action conditioning; PredNet itself ignores the action.
+    def cell_extra_channels(self) -> int:
+        """Channels `cell_extra_input` adds to every ConvLSTM's input."""
+        return 0
+
+    def cell_extra_input(self, action: Tensor, height: int, width: int) -> list[Tensor]:
+        """Extra maps [B, c, height, width] for a layer's ConvLSTM input, from a_{t-1}."""
+        return []
+
+    def unit_weights(self, layer: int, action: Tensor) -> Tensor:
+        """Weights [B, num_units] of the layer's ConvLSTM units, from a_{t-1}."""
+        return action.new_ones(action.shape[0], self.num_units)
+
+    def initial_state(self, batch: int, height: int, width: int, like: Tensor) -> dict[str, list[Tensor]]:
+        """Zero R, cell, E for every layer at the resolution of that layer."""
+        state = {"R": [], "c": [], "E": []}
+        for layer in range(self.num_layers):
+            h, w = height // 2**layer, width // 2**layer
+            r = self.r_stack_sizes[layer]
+            state["R"].append(like.new_zeros(batch, r, h, w))
+            state["c"].append(like.new_zeros(batch, self.num_units, r, h, w))
+            state["E"].append(like.new_zeros(batch, 2 * self.stack_sizes[layer], h, w))
+        return state
+
+    def step(self, frame: Tensor | None, action: Tensor, state: dict[str, list[Tensor]]) -> tuple[Tensor, dict, list[Tensor]]:
+        """One time step: x_t and a_{t-1} in, (x̂_t, new state, per-layer mean errors) out.
+
+        `frame=None` feeds the model its own prediction x̂_t in place of x_t (closed loop). The new
+        state also holds `units`: each layer's unit outputs [B, units, R, H, W] before the
+        weighted sum, for the figures of the generative units.
+        """
+        R_new, c_new, units_out = [None] * self.num_layers, [None] * self.num_layers, [None] * self.num_layers
+        for layer in reversed(range(self.num_layers)):  # generative pass, top-down
+            R_prev = state["R"][layer]
+            inputs = [state["E"][layer], R_prev] + self.cell_extra_input(action, *R_prev.shape[-2:])
+            if layer < self.num_layers - 1:
+                inputs.append(F.interpolate(R_new[layer + 1], scale_factor=2, mode="nearest"))
+            gates = self.cells[layer](torch.cat(inputs, dim=1))
+            b, _, h, w = gates.shape
+            gates = gates.view(b, 4, self.num_units, self.r_stack_sizes[layer], h, w)
+            i, f, o = hard_sigmoid(gates[:, 0]), hard_sigmoid(gates[:, 1]), hard_sigmoid(gates[:, 2])
+            g = torch.tanh(gates[:, 3])
+            c_new[layer] = f * state["c"][layer] + i * g
+            units_out[layer] = o * torch.tanh(c_new[layer])  # [B, units, R, H, W]
+            weights = self.unit_weights(layer, action)  # [B, units]
+            R_new[layer] = torch.einsum("bu,burhw->brhw", weights, units_out[layer])
+
+        E_new, layer_errors = [None] * self.num_layers, []
+        for layer in range(self.num_layers):  # discriminative pass, bottom-up
+            A_hat = F.relu(self.ahat_convs[layer](R_new[layer]))
+            if layer == 0:
+                prediction = A_hat = A_hat.clamp(max=self.pixel_max)
+                A = prediction if frame is None else frame
+            E_new[layer] = torch.cat([F.relu(A - A_hat), F.relu(A_hat - A)], dim=1)
+            layer_errors.append(E_new[layer].pow(self.error_power).mean(dim=(1, 2, 3)))
+            if layer < self.num_layers - 1:
+                A = F.max_pool2d(F.relu(self.a_convs[layer](E_new[layer])), 2)
+        return prediction, {"R": R_new, "c": c_new, "E": E_new, "units": units_out}, layer_errors
+
+    def run(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None) -> tuple[Tensor, Tensor, list]:
+        """Predictions [B,T,C,H,W], errors [B,T,layers], and each step's state.
+
+        From step `extrap_start` on, the model's own prediction x̂_t replaces x_t as input
+        (Lotter et al.'s extrapolation mode), so x̂_t for t > extrap_start never sees
+        x_{extrap_start} or later. Actions stay the true ones.
+        """
+        batch, steps, _, height, width = frames.shape
+        state = self.initial_state(batch, height, width, frames)
+        no_action = actions.new_zeros(batch, actions.shape[-1])
+        predictions, errors, states = [], [], []
+        for t in range(steps):
+            closed_loop = extrap_start is not None and t >= extrap_start
+            prev_action = actions[:, t - 1] if t > 0 else no_action
+            prediction, state, layer_errors = self.step(None if closed_loop else frames[:, t], prev_action, state)
+            predictions.append(prediction)
+            errors.append(torch.stack(layer_errors, dim=1))
+            states.append(state)
+        return torch.stack(predictions, dim=1), torch.stack(errors, dim=1), states
+
+    def forward(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None) -> Tensor:
+        return self.run(frames, actions, extrap_start)[0]
+
+    def loss(self, frames: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
+        """PredNet's training loss (weighted error units, t >= 1) and the predictions."""
+        predictions, errors, _ = self.run(frames, actions)
+        return (errors[:, 1:] * self.layer_loss_weights).sum(dim=-1).mean(), predictions

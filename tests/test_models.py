@@ -1,0 +1,149 @@
+"""Models: time alignment, AFA-PredNet against the authors' bugs, PredNet equivalence, bad input."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from models.afa_prednet import AFAPredNet
+from models.concat_prednet import ConcatPredNet
+from models.convlstm import ConvLSTMPredictor
+from models.copylast import CopyLast
+from models.prednet import PredNet
+
+B, T, C, H, W, A = 3, 6, 1, 8, 12, 2
+
+
+def make(name: str, **kwargs):
+    sizes = {"stack_sizes": [C, 4], "r_stack_sizes": [4, 4], "height": H, "width": W}
+    return {
+        "prednet": lambda: PredNet(**sizes, **kwargs),
+        "afa": lambda: AFAPredNet(num_gu=3, action_dim=A, **sizes, **kwargs),
+        "concat": lambda: ConcatPredNet(action_dim=A, **sizes, **kwargs),
+        "convlstm": lambda: ConvLSTMPredictor(channels=C, hidden_sizes=[4, 4], height=H, width=W, **kwargs),
+        "convlstm_concat": lambda: ConvLSTMPredictor(channels=C, hidden_sizes=[4, 4], action="concat", action_dim=A, height=H, width=W),
+        "copylast": lambda: CopyLast(),
+    }[name]()
+
+
+def inputs(seed: int = 0):
+    generator = torch.Generator().manual_seed(seed)
+    return torch.rand(B, T, C, H, W, generator=generator), torch.rand(B, T, A, generator=generator)
+
+
+MODELS = ["prednet", "afa", "concat", "convlstm", "convlstm_concat", "copylast"]
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_shape_and_range(name):
+    frames, actions = inputs()
+    predictions = make(name)(frames, actions)
+    assert predictions.shape == frames.shape
+    assert predictions.min() >= 0 and predictions.max() <= 1
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_prediction_never_sees_its_own_frame(name):
+    """x̂_t may use x_0..x_{t-1} and a_0..a_{t-1}, never x_t or a_t (SPEC time alignment)."""
+    torch.manual_seed(0)
+    model = make(name)
+    frames, actions = inputs()
+    reference = model(frames, actions)
+    t = 3
+    changed_frames, changed_actions = frames.clone(), actions.clone()
+    changed_frames[:, t:] = torch.rand_like(frames[:, t:])
+    changed_actions[:, t:] = torch.rand_like(actions[:, t:])
+    changed = model(changed_frames, changed_actions)
+    torch.testing.assert_close(changed[:, : t + 1], reference[:, : t + 1], rtol=0, atol=0)
+    assert not torch.equal(changed[:, t + 1 :], reference[:, t + 1 :])
+
+
+@pytest.mark.parametrize("name", ["afa", "concat", "convlstm_concat"])
+def test_action_conditioned_models_use_the_previous_action(name):
+    torch.manual_seed(0)
+    model = make(name)
+    frames, actions = inputs()
+    reference = model(frames, actions)
+    changed_actions = actions.clone()
+    changed_actions[:, 2] += 1.0  # a_2 acts on x̂_3 first
+    changed = model(frames, changed_actions)
+    torch.testing.assert_close(changed[:, :3], reference[:, :3], rtol=0, atol=0)
+    assert (changed[:, 3] - reference[:, 3]).abs().max() > 0
+
+
+@pytest.mark.parametrize("name", ["prednet", "afa", "concat", "convlstm", "copylast"])
+def test_closed_loop_ignores_frames_after_the_context(name):
+    torch.manual_seed(0)
+    model = make(name)
+    frames, actions = inputs()
+    context = 2
+    reference = model(frames, actions, extrap_start=context)
+    changed = frames.clone()
+    changed[:, context:] = torch.rand_like(frames[:, context:])
+    torch.testing.assert_close(model(changed, actions, extrap_start=context), reference, rtol=0, atol=0)
+
+
+def test_afa_with_one_unit_weighted_one_is_prednet():
+    """num_gu = 1 and the unit weight fixed at 1: exactly PredNet with the same weights."""
+    torch.manual_seed(0)
+    prednet = make("prednet", layer_loss_weights=[1.0, 0.1])
+    afa = AFAPredNet(num_gu=1, action_dim=A, stack_sizes=[C, 4], r_stack_sizes=[4, 4], layer_loss_weights=[1.0, 0.1], height=H, width=W)
+    missing, unexpected = afa.load_state_dict(prednet.state_dict(), strict=False)
+    assert not unexpected and all(key.startswith("mlps.") for key in missing)
+    afa.unit_weights = lambda layer, action: action.new_ones(action.shape[0], 1)
+    frames, actions = inputs()
+    torch.testing.assert_close(afa(frames, actions), prednet(frames, actions), rtol=0, atol=0)
+    torch.testing.assert_close(afa.loss(frames, actions)[0], prednet.loss(frames, actions)[0], rtol=0, atol=0)
+
+
+def test_afa_mlp_is_trained():
+    """The authors' code rebuilt the MLP in every forward call, so it never learned."""
+    torch.manual_seed(0)
+    model = make("afa")
+    before = [p.detach().clone() for p in model.mlps.parameters()]
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    frames, actions = inputs()
+    for _ in range(3):
+        loss, _ = model.loss(frames, actions)
+        optimizer.zero_grad()
+        loss.backward()
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.mlps.parameters())
+        optimizer.step()
+    assert all(not torch.equal(a, b) for a, b in zip(before, model.mlps.parameters()))
+    assert model.mlps[0] is model.mlps[0]  # built once, not per call
+
+
+def test_afa_units_have_separate_states():
+    """Each unit's cell state comes from its own weights (the authors' units were chained)."""
+    torch.manual_seed(0)
+    model = make("afa")
+    frames, actions = inputs()
+    _, _, states = model.run(frames, actions)
+    r = model.r_stack_sizes[0]
+    units = model.num_units
+    with torch.no_grad():  # perturb only unit 0's gate weights in layer 0
+        for gate in range(4):
+            start = gate * units * r
+            model.cells[0].weight[start : start + r] += 1.0
+    _, _, perturbed = model.run(frames, actions)
+    # [B, units, R, H, W] at t = 1, the first step with an input (E^0); R^0 = 0 feeds no mix yet.
+    first_c, perturbed_c = states[1]["c"][0], perturbed[1]["c"][0]
+    assert not torch.equal(first_c[:, 0], perturbed_c[:, 0])
+    torch.testing.assert_close(first_c[:, 1:], perturbed_c[:, 1:], rtol=0, atol=0)
+    assert not torch.equal(first_c[:, 1], first_c[:, 2])  # and the units differ from each other
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: AFAPredNet(num_gu=0, action_dim=A), "num_gu=0"),
+        (lambda: AFAPredNet(mlp_hidden=0, action_dim=A), "mlp_hidden=0"),
+        (lambda: AFAPredNet(gate="tanh", action_dim=A), "gate='tanh'"),
+        (lambda: PredNet(stack_sizes=[1, 4, 8], r_stack_sizes=[4, 4, 8], height=6, width=12), "height=6"),
+        (lambda: PredNet(stack_sizes=[1, 4], r_stack_sizes=[4, 4, 8]), "stack_sizes=[1, 4] and r_stack_sizes=[4, 4, 8]"),
+        (lambda: ConvLSTMPredictor(action="film"), "action='film'"),
+    ],
+)
+def test_bad_settings_name_the_key(build, message):
+    with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        build()
