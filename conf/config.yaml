@@ -12,3 +12,4 @@ defaults:
 seed: 0        # data generation, initialisation and shuffling
 force: false   # rerun a configuration that already has a FINISHED run
 threads: null  # torch threads per run; null leaves torch's default (all cores)
+checkpoint_dir: checkpoints   # last/best checkpoints per config_hash; a killed run resumes from here

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import shutil
 import time
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import lightning as L
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
+from lightning.pytorch.callbacks import ModelCheckpoint
 from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.flop_counter import FlopCounterMode
@@ -21,7 +23,7 @@ from bench import figures
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.task import PredictionTask
-from bench.tracking import RunLogger, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, ui_command
+from bench.tracking import RunLogger, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, retry_locked, ui_command
 
 log = logging.getLogger("bench")
 
@@ -120,11 +122,27 @@ def train(cfg: DictConfig) -> dict[str, float]:
         "git_sha": git_sha(),
         "data_hash": datamodule.data_hash,
     }
-    run = client.create_run(experiment_id, run_name=f"{tags['model']}-{tags['data']}-s{cfg.seed}", tags=tags)
-    run_id = run.info.run_id
-    log.info("MLflow run %s (experiment %s)", run_id, cfg.tracking.experiment)
+    checkpoints = Path(cfg.checkpoint_dir) / tags["config_hash"]
+    previous = latest_run(client, experiment_id, tags["config_hash"])
+    if previous is not None and previous.info.status == "FINISHED" and not cfg.force:
+        print(
+            f"skipped: config_hash {tags['config_hash']} already has FINISHED run {previous.info.run_id} "
+            f"(force=true reruns it); {ui_command(uri)}",
+            flush=True,
+        )
+        return previous.data.metrics
+    resume = checkpoints / "last.ckpt"
+    if previous is not None and previous.info.status != "FINISHED" and resume.is_file():
+        run_id = previous.info.run_id  # a killed or failed run goes on where its checkpoint left it
+        client.update_run(run_id, status="RUNNING")
+        log.info("resuming MLflow run %s from %s", run_id, resume)
+    else:
+        shutil.rmtree(checkpoints, ignore_errors=True)  # a forced rerun starts from scratch
+        resume = None
+        run_id = client.create_run(experiment_id, run_name=f"{tags['model']}-{tags['data']}-s{cfg.seed}", tags=tags).info.run_id
+        log.info("MLflow run %s (experiment %s)", run_id, cfg.tracking.experiment)
     try:
-        scalars = fit_and_evaluate(cfg, datamodule, task, client, run_id)
+        scalars = fit_and_evaluate(cfg, datamodule, task, client, run_id, checkpoints, resume)
     except KeyboardInterrupt:
         client.set_terminated(run_id, "KILLED")
         raise
@@ -136,16 +154,30 @@ def train(cfg: DictConfig) -> dict[str, float]:
     return scalars
 
 
-def fit_and_evaluate(cfg: DictConfig, datamodule, task: PredictionTask, client: MlflowClient, run_id: str) -> dict[str, float]:
+def latest_run(client: MlflowClient, experiment_id: str, config_hash: str):
+    """The newest run of this configuration in the experiment, or None."""
+    runs = retry_locked(
+        lambda: client.search_runs(
+            [experiment_id], filter_string=f"tags.config_hash = '{config_hash}'", order_by=["attributes.start_time DESC"], max_results=1
+        )
+    )
+    return runs[0] if runs else None
+
+
+def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: MlflowClient, run_id: str, checkpoints: Path, resume: Path | None):
+    """Train (from `resume` if given), test, log; returns the scalars."""
     logger = RunLogger(tracking_uri=cfg.tracking.uri, run_id=run_id)
-    log_config(client, run_id, cfg)
+    if resume is None:
+        log_config(client, run_id, cfg)
     throughput = TrainThroughput()
-    trainer = build("trainer", cfg.trainer, logger=logger, callbacks=[throughput])
+    # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
+    checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
+    trainer = build("trainer", cfg.trainer, logger=logger, callbacks=[throughput, checkpoint])
 
     started = time.perf_counter()
     trainable = any(p.requires_grad for p in task.model.parameters())
     if trainable:  # copy-last has nothing to train
-        trainer.fit(task, datamodule=datamodule)
+        trainer.fit(task, datamodule=datamodule, ckpt_path=resume)
     train_seconds = time.perf_counter() - started
     task.eval()
     trainer.test(task, datamodule=datamodule, verbose=False)

@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 from bench.errors import ConfigError
 
 # Keys that never change a run's result; left out of config_hash.
-UNHASHED_KEYS = ("tracking", "force", "threads")
+UNHASHED_KEYS = ("tracking", "force", "threads", "checkpoint_dir")
 
 
 def check_uri(uri: str) -> None:

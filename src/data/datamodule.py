@@ -20,7 +20,7 @@ import hashlib
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 SPLITS = ("train", "val", "test")
 
@@ -54,6 +54,24 @@ class DictDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         return {key: value[index] for key, value in self.tensors.items()}
+
+
+class EpochShuffle(Sampler[int]):
+    """A permutation drawn from (seed, epoch) alone: a run resumed at epoch e sees the batches an
+    uninterrupted run would. Lightning calls `set_epoch` at the start of every epoch."""
+
+    def __init__(self, length: int, seed: int):
+        self.length, self.seed, self.epoch = length, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __iter__(self):
+        generator = torch.Generator().manual_seed(self.seed + self.epoch)
+        return iter(torch.randperm(self.length, generator=generator).tolist())
 
 
 class SequenceDataModule(L.LightningDataModule):
@@ -131,13 +149,12 @@ class SequenceDataModule(L.LightningDataModule):
 
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         self.setup()
-        generator = torch.Generator().manual_seed(split_seed(self.seed, split))
+        dataset = DictDataset(self.splits[split])
         return DataLoader(
-            DictDataset(self.splits[split]),
+            dataset,
             batch_size=self.batch_size,
-            shuffle=shuffle,
+            sampler=EpochShuffle(len(dataset), split_seed(self.seed, split)) if shuffle else None,
             drop_last=shuffle,
-            generator=generator,
             num_workers=self.loader_workers,
             persistent_workers=self.loader_workers > 0,
         )

@@ -1,0 +1,75 @@
+"""Idempotent reruns, resume after kill -9, determinism, non-finite losses."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from conftest import QUICK, run_cli
+
+# Three short epochs, so that a kill can land after a checkpoint and before the end.
+EPOCHS = [arg for arg in QUICK if not arg.startswith("trainer.max_epochs")] + ["trainer.max_epochs=3"]
+
+
+def runs(workdir):
+    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    experiment = client.get_experiment_by_name("bench")
+    return client.search_runs([experiment.experiment_id]) if experiment else []
+
+
+def test_finished_config_is_skipped_unless_forced(workdir):
+    first = run_cli(["model=copylast", *QUICK], workdir)
+    assert first.returncode == 0, first.stderr[-2000:]
+    again = run_cli(["model=copylast", *QUICK], workdir)
+    assert again.returncode == 0 and "skipped: config_hash" in again.stdout
+    assert len(runs(workdir)) == 1
+    forced = run_cli(["model=copylast", "force=true", *QUICK], workdir)
+    assert forced.returncode == 0 and "skipped" not in forced.stdout
+    assert len(runs(workdir)) == 2
+
+
+def test_same_seed_same_metrics(workdir):
+    for _ in range(2):
+        result = run_cli(["model=afa", "force=true", *QUICK], workdir)
+        assert result.returncode == 0, result.stderr[-2000:]
+    first, second = runs(workdir)
+    for key in ("test/mse", "rollout/mse", "cf/mse"):
+        assert first.data.metrics[key] == second.data.metrics[key]
+
+
+def test_kill_9_then_rerun_resumes_into_the_same_run(workdir, tmp_path_factory):
+    reference_dir = tmp_path_factory.mktemp("reference")
+    reference = run_cli(["model=afa", *EPOCHS], reference_dir)
+    assert reference.returncode == 0, reference.stderr[-2000:]
+    expected = runs(reference_dir)[0].data.metrics["test/mse"]
+
+    process = subprocess.Popen([sys.executable, "-m", "bench", "model=afa", *EPOCHS], cwd=workdir,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not list(workdir.glob("checkpoints/*/last.ckpt")) and time.monotonic() < deadline:
+        assert process.poll() is None, "the run ended before it could be killed"
+        time.sleep(0.05)
+    time.sleep(0.5)  # let the checkpoint write complete (Lightning writes it atomically)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert runs(workdir)[0].info.status == "RUNNING"
+
+    resumed = run_cli(["model=afa", *EPOCHS], workdir)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "resuming MLflow run" in resumed.stderr + resumed.stdout
+    (run,) = runs(workdir)
+    assert run.info.status == "FINISHED"
+    assert run.data.metrics["test/mse"] == pytest.approx(expected, abs=1e-6)
+
+
+def test_non_finite_loss_fails_the_run(workdir):
+    result = run_cli(["model=afa", "optim.lr=1e30", *EPOCHS], workdir)
+    assert result.returncode != 0
+    assert "train/loss is nan" in result.stderr or "train/loss is inf" in result.stderr
+    assert runs(workdir)[0].info.status == "FAILED"
