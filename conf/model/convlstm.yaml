@@ -1,7 +1,7 @@
 # Stacked ConvLSTM next-frame predictor (Shi et al. 2015), trained on pixel MSE.
 _target_: models.convlstm.ConvLSTMPredictor
 channels: 1
-hidden_sizes: [32, 32]
+hidden_sizes: [28, 28]   # 100k parameters, comparable with prednet (95.8k) and afa (97.5k)
 kernel_size: 3
 action: none      # none (action-blind) | concat (tiled action on every layer's input)
 height: ${data.height}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import subprocess
 import time
 import urllib.error
@@ -108,10 +109,17 @@ class RunLogger(MLFlowLogger):
         pass
 
 
+def redact(uri: str) -> str:
+    """A URI without its user:password@ part, fit to be logged."""
+    return re.sub(r"//[^/@]*@", "//", uri)
+
+
 def log_config(client: MlflowClient, run_id: str, cfg: DictConfig) -> None:
     """The resolved config as an artifact and as params named like overrides (model.num_gu)."""
-    client.log_text(run_id, OmegaConf.to_yaml(cfg, resolve=True), "config.yaml")
-    flat = pd.json_normalize(OmegaConf.to_container(cfg, resolve=True), sep=".").iloc[0].to_dict()
+    container = OmegaConf.to_container(cfg, resolve=True)
+    container["tracking"]["uri"] = redact(container["tracking"]["uri"])
+    client.log_text(run_id, OmegaConf.to_yaml(OmegaConf.create(container)), "config.yaml")
+    flat = pd.json_normalize(container, sep=".").iloc[0].to_dict()
     params = [Param(key, str(value)[:6000]) for key, value in sorted(flat.items())]
     for start in range(0, len(params), 100):  # MLflow's limit per call
         retry_locked(lambda: client.log_batch(run_id, params=params[start : start + 100]))

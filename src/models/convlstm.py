@@ -38,7 +38,7 @@ class ConvLSTMPredictor(nn.Module):
     def __init__(
         self,
         channels: int = 1,
-        hidden_sizes: list[int] = (32, 32),
+        hidden_sizes: list[int] = (28, 28),
         kernel_size: int = 3,
         action: str = "none",
         action_dim: int = 0,

@@ -1,0 +1,39 @@
+"""MLflow wiring that needs no training: URI checks, redaction, config hashing."""
+
+from __future__ import annotations
+
+import pytest
+from omegaconf import OmegaConf
+
+from bench.errors import ConfigError
+from bench.tracking import check_uri, config_hash, redact, ui_command
+
+
+def test_credentials_never_reach_the_params():
+    assert redact("http://alice:secret@mlflow.lab:5000/") == "http://mlflow.lab:5000/"
+    assert redact("sqlite:///mlflow.db") == "sqlite:///mlflow.db"
+
+
+@pytest.mark.parametrize("uri", ["file:./mlruns", "./mlruns", "http://127.0.0.1:9", "sqlite:///no/such/folder/mlflow.db"])
+def test_unusable_uris_are_refused_with_the_key(uri, monkeypatch):
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    with pytest.raises(ConfigError, match="tracking.uri="):
+        check_uri(uri)
+
+
+def test_file_store_allowed_when_asked(monkeypatch):
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")
+    check_uri("file:./mlruns")
+
+
+def test_config_hash_ignores_where_results_go():
+    base = {"seed": 0, "model": {"num_gu": 2}, "tracking": {"uri": "sqlite:///a.db"}, "force": False}
+    moved = {**base, "tracking": {"uri": "sqlite:///b.db"}, "force": True}
+    changed = {**base, "model": {"num_gu": 4}}
+    assert config_hash(OmegaConf.create(base)) == config_hash(OmegaConf.create(moved))
+    assert config_hash(OmegaConf.create(base)) != config_hash(OmegaConf.create(changed))
+
+
+def test_ui_command_is_absolute(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert ui_command("sqlite:///mlflow.db") == f"mlflow ui --backend-store-uri sqlite:///{tmp_path / 'mlflow.db'}"
