@@ -16,10 +16,10 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
 from mlflow.tracking import MlflowClient
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench import figures
+from bench import figures, sweep
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.task import PredictionTask
@@ -95,6 +95,16 @@ def choice(group: str) -> str:
     return HydraConfig.get().runtime.choices.get(group, "?") if HydraConfig.initialized() else "?"
 
 
+def run_tags(cfg: DictConfig) -> dict[str, str]:
+    """The tags of a run that need no data: what it is, which code, and its sweep (bench.sweep)."""
+    tags = {"model": choice("model"), "data": choice("data"), "seed": str(cfg.seed), "config_hash": config_hash(cfg), "git_sha": git_sha()}
+    return tags | sweep.job_tags()
+
+
+def run_name(tags: dict[str, str]) -> str:
+    return f"{tags['model']}-{tags['data']}-s{tags['seed']}"
+
+
 def train(cfg: DictConfig) -> dict[str, float]:
     """One run: returns the logged scalars. Raises ConfigError before anything is written."""
     uri = cfg.tracking.uri
@@ -114,14 +124,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
 
     client = MlflowClient(tracking_uri=uri)
     experiment_id = ensure_experiment(uri, cfg.tracking.experiment)
-    tags = {
-        "model": choice("model"),
-        "data": choice("data"),
-        "seed": str(cfg.seed),
-        "config_hash": config_hash(cfg),
-        "git_sha": git_sha(),
-        "data_hash": datamodule.data_hash,
-    }
+    tags = {**run_tags(cfg), "data_hash": datamodule.data_hash}
     checkpoints = Path(cfg.checkpoint_dir) / tags["config_hash"]
     previous = latest_run(client, experiment_id, tags["config_hash"])
     if previous is not None and previous.info.status == "FINISHED" and not cfg.force:
@@ -139,7 +142,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     else:
         shutil.rmtree(checkpoints, ignore_errors=True)  # a forced rerun starts from scratch
         resume = None
-        run_id = client.create_run(experiment_id, run_name=f"{tags['model']}-{tags['data']}-s{cfg.seed}", tags=tags).info.run_id
+        run_id = client.create_run(experiment_id, run_name=run_name(tags), tags=tags).info.run_id
         log.info("MLflow run %s (experiment %s)", run_id, cfg.tracking.experiment)
     try:
         scalars = fit_and_evaluate(cfg, datamodule, task, client, run_id, checkpoints, resume)
@@ -226,8 +229,33 @@ def print_results(scalars: dict[str, float], tags: dict[str, str], uri: str) -> 
     print("\n".join(lines), flush=True)
 
 
+def sweep_job(cfg: DictConfig) -> float | None:
+    """One job of a multirun. Its run joins the sweep (also a run that train() reused or resumed),
+    and an error is recorded on a FAILED run instead of raised, so that the other jobs still run;
+    the sweep exits non-zero at its end (bench.sweep)."""
+    started_ms = int(time.time() * 1000)
+    client = MlflowClient(tracking_uri=cfg.tracking.uri)
+    experiment_id = ensure_experiment(cfg.tracking.uri, cfg.tracking.experiment)
+    tags = run_tags(cfg)
+    try:
+        result, error = train(cfg)["test/mse"], None
+    except Exception as caught:
+        result, error = None, caught
+        sweep.log_failure(error)
+    run = latest_run(client, experiment_id, tags["config_hash"])
+    if error is not None and not (run and run.info.status == "FAILED" and run.info.end_time >= started_ms):
+        run = client.create_run(experiment_id, run_name=run_name(tags), tags=tags)  # train() failed before it opened a run
+        log_config(client, run.info.run_id, cfg)
+        client.set_terminated(run.info.run_id, "FAILED")
+    sweep.join(client, run.info.run_id, error)
+    return result
+
+
+@sweep.accept_presets(config_dir())
 @hydra.main(version_base="1.3", config_path=config_dir(), config_name="config")
 def main(cfg: DictConfig) -> float | None:
+    if sweep.in_multirun():
+        return sweep_job(cfg)
     try:
         return train(cfg)["test/mse"]
     except ConfigError as error:

@@ -1,0 +1,15 @@
+# @package _global_
+# The daily ablation: AFA-PredNet with 1, 2, 4 and 8 generative units per layer, seeds 0-2 (12 jobs).
+#   python -m bench +experiment=gu_ablation            (a multirun by itself: no -m needed)
+#   ... hydra/launcher=joblib hydra.launcher.n_jobs=2  (two jobs at a time)
+# Command-line overrides apply to every job (e.g. trainer.max_epochs=5); a swept key given on the
+# command line (model.num_gu=2,4) replaces the list below. The report goes to reports/<sweep id>/.
+defaults:
+  - override /model: afa
+
+hydra:
+  mode: MULTIRUN
+  sweeper:
+    params:
+      model.num_gu: 1,2,4,8
+      seed: 0,1,2

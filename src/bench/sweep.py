@@ -1,0 +1,182 @@
+"""Sweeps: a Hydra multirun is one MLflow parent run with a child run per job, and ends with its report.
+
+`SweepCallback` (registered under `hydra.callbacks` in conf/config.yaml) runs in the launching
+process: before any job it creates the MLflow database, the experiment and the parent run (parallel
+jobs on a new SQLite file otherwise race in its schema migration); after the last job it writes the
+report (bench.report), closes the parent run, and exits non-zero if a job failed. The jobs run in
+that process (basic launcher) or in joblib's worker processes (`hydra/launcher=joblib`); they learn
+their sweep from environment variables the callback sets, which the workers inherit.
+
+Threads: joblib's workers get OMP_NUM_THREADS = cores // n_jobs from joblib itself, and torch
+follows it, so parallel jobs do not oversubscribe the CPU (1 thread each with n_jobs=2 on 2 cores).
+`threads=N` still overrides it per job.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from hydra.core.hydra_config import HydraConfig
+from hydra.experimental.callback import Callback
+from hydra.types import RunMode
+from mlflow.entities import RunTag
+from mlflow.tracking import MlflowClient
+from omegaconf import DictConfig
+
+from bench import report
+from bench.errors import ConfigError
+from bench.tracking import check_uri, ensure_experiment, git_sha, redact, retry_locked, ui_command
+
+log = logging.getLogger("bench")
+
+SWEEP_ID = "BENCH_SWEEP_ID"
+PARENT_RUN_ID = "BENCH_SWEEP_PARENT_RUN_ID"
+
+
+def in_multirun() -> bool:
+    return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+
+
+def job_tags() -> dict[str, str]:
+    """Tags that put a job's run into its sweep: none outside a sweep."""
+    if not (in_multirun() and os.environ.get(SWEEP_ID)):
+        return {}
+    hydra = HydraConfig.get()
+    return {
+        "sweep_id": os.environ[SWEEP_ID],
+        "mlflow.parentRunId": os.environ[PARENT_RUN_ID],
+        "sweep_job": str(hydra.job.num),
+        "overrides": redact(shlex.join(hydra.overrides.task)),  # `python -m bench` + these reruns the job alone
+        "job_dir": hydra.runtime.output_dir,  # its log, with the traceback if it failed
+    }
+
+
+def one_line(error: BaseException) -> str:
+    """A ConfigError's own message (it names the key and the fix), else the type and first line."""
+    if isinstance(error, ConfigError):
+        return str(error)
+    first = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {first[0] if first else ''}"[:500]
+
+
+def join(client: MlflowClient, run_id: str, error: BaseException | None = None) -> None:
+    """Tag run `run_id` as this job's (it may be a run reused or resumed from an earlier sweep: it
+    moves to this one) and, if the job failed, with its one-line `error`."""
+    tags = job_tags() | ({"error": one_line(error)} if error is not None else {})
+    retry_locked(lambda: client.log_batch(run_id, tags=[RunTag(key, value) for key, value in tags.items()]))
+
+
+def log_failure(error: Exception) -> None:
+    """A job's error in its log (Hydra's job log file and the console); the sweep goes on."""
+    if isinstance(error, ConfigError):
+        log.error("job failed: %s", error)
+    else:
+        log.error("job failed", exc_info=error)
+
+
+def accept_presets(conf_dir: str):
+    """Decorate the `@hydra.main` entry so that `+experiment=NAME` and `experiment=NAME` both work
+    and an unknown NAME ends with one line naming the key.
+
+    conf/config.yaml has `experiment: null` in its defaults, so Hydra takes only `experiment=NAME`
+    (`+experiment=NAME` would add a second entry); the '+' is dropped from sys.argv before Hydra
+    parses it, which is the only place a Hydra app can rewrite its command line.
+    """
+    presets = Path(conf_dir) / "experiment"
+
+    def decorate(entry):
+        @functools.wraps(entry)
+        def checked(*args, **kwargs):
+            sys.argv[1:] = [normalise_preset(arg, presets) for arg in sys.argv[1:]]
+            return entry(*args, **kwargs)
+
+        return checked
+
+    return decorate
+
+
+def normalise_preset(arg: str, presets: Path) -> str:
+    """`+experiment=NAME` as `experiment=NAME`, after checking that every NAME (a,b sweeps) exists."""
+    key, _, value = arg.lstrip("+").partition("=")
+    if key != "experiment" or not value:
+        return arg
+    for name in value.split(","):
+        if not (presets / f"{name}.yaml").is_file():
+            known = ", ".join(sorted(path.stem for path in presets.glob("*.yaml")))
+            print(f"error: experiment={name}: no such preset in conf/experiment/; choose one of: {known}", file=sys.stderr, flush=True)
+            raise SystemExit(2)
+    return f"experiment={value}"
+
+
+@contextlib.contextmanager
+def stop_on_error():
+    """Hydra turns a callback's exception into a warning and carries on; a sweep that cannot have
+    its parent run must stop instead: one line for a ConfigError (exit 2), a traceback otherwise."""
+    try:
+        yield
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+    except Exception:
+        log.exception("the sweep could not start")
+        raise SystemExit(1) from None
+
+
+class SweepCallback(Callback):
+    """One MLflow parent run per multirun, its report when the last job ends, and a non-zero exit
+    listing the jobs that failed."""
+
+    def __init__(self, reports_dir: str = "reports"):
+        self.reports_dir = reports_dir
+
+    def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
+        uri = config.tracking.uri
+        preset = config.hydra.runtime.choices.get("experiment")
+        self.sweep_id = f"{preset or 'sweep'}-{time.strftime('%Y%m%d-%H%M%S')}"
+        with stop_on_error():
+            check_uri(uri)
+            self.experiment_id = ensure_experiment(uri, config.tracking.experiment)  # creates the database, once, here
+            tags = {
+                "sweep_id": self.sweep_id,
+                "sweep_parent": "true",
+                "command": redact(shlex.join(["python", "-m", "bench", *sys.argv[1:]])),  # no user:password@ of a URI
+                "git_sha": git_sha(),
+                **({"preset": preset} if preset else {}),
+            }
+            self.parent_id = MlflowClient(tracking_uri=uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
+        os.environ[SWEEP_ID], os.environ[PARENT_RUN_ID] = self.sweep_id, self.parent_id
+        print(f"sweep {self.sweep_id}: MLflow parent run {self.parent_id}; the report goes to {Path(self.reports_dir) / self.sweep_id}/", flush=True)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
+        for name in (SWEEP_ID, PARENT_RUN_ID):
+            os.environ.pop(name, None)
+        uri = config.tracking.uri
+        client = MlflowClient(tracking_uri=uri)
+        folder = self.write_report(uri)
+        runs = client.search_runs([self.experiment_id], f"tags.sweep_id = '{self.sweep_id}'", max_results=50000)
+        jobs = [run for run in runs if run.info.run_id != self.parent_id]
+        failed = sorted((run for run in jobs if run.info.status != "FINISHED"), key=lambda run: int(run.data.tags.get("sweep_job", 0)))
+        client.set_terminated(self.parent_id, "FINISHED" if folder and not failed else "FAILED")
+        if failed:
+            lines = [f"sweep {self.sweep_id}: {len(failed)} of {len(jobs)} jobs failed:"]
+            lines += [f"  [{run.data.tags.get('overrides', run.info.run_name)}] {run.data.tags.get('error', run.info.status)}" for run in failed]
+            print("\n".join(lines), file=sys.stderr, flush=True)
+        if failed or folder is None:
+            raise SystemExit(1)
+
+    def write_report(self, uri: str) -> Path | None:
+        """The sweep's report folder, or None (logged) if it could not be written."""
+        try:
+            folder = report.write_report(uri, self.sweep_id, self.reports_dir)
+        except Exception:
+            log.exception("sweep %s: the report could not be written; retry with `python -m bench.report %s`", self.sweep_id, self.sweep_id)
+            return None
+        print(f"report: {folder / 'report.md'} (also report.html, results.csv); {ui_command(uri)}", flush=True)
+        return folder

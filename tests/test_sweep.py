@@ -1,0 +1,105 @@
+"""Sweeps end to end: parent and child runs, a failing job, parallel jobs, the report, presets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from mlflow.tracking import MlflowClient
+
+from bench import sweep
+from bench.app import config_dir
+from conftest import QUICK, run_cli
+
+# QUICK with one training batch and one test batch per job: these tests are about the sweep.
+SWEEP_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
+
+
+def sweep_runs(workdir, sweep_id: str):
+    """(parent run, child runs by run id) of sweep `sweep_id` in the test's mlflow.db."""
+    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    runs = client.search_runs([client.get_experiment_by_name("bench").experiment_id], f"tags.sweep_id = '{sweep_id}'")
+    (parent,) = [run for run in runs if run.data.tags.get("sweep_parent") == "true"]
+    children = {run.info.run_id: run for run in runs if run is not parent}
+    assert all(run.data.tags["mlflow.parentRunId"] == parent.info.run_id for run in children.values())
+    return parent, children
+
+
+def sweep_id_of(stdout: str) -> str:
+    return next(line.split()[1].rstrip(":") for line in stdout.splitlines() if line.startswith("sweep "))
+
+
+def results(workdir, sweep_id: str) -> pd.DataFrame:
+    return pd.read_csv(workdir / "reports" / sweep_id / "results.csv").set_index("configuration")
+
+
+@pytest.fixture(scope="module")
+def parallel_sweep(tmp_path_factory):
+    """A preset's sweep of two AFA-PredNets, two jobs at a time, on a new database: (workdir, result).
+    `+experiment=gu_ablation` is a multirun by itself; its num_gu list is overridden here."""
+    workdir = tmp_path_factory.mktemp("sweep")
+    args = ["+experiment=gu_ablation", "model.num_gu=1,2", "seed=0", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", *SWEEP_QUICK]
+    return workdir, run_cli(args, workdir)
+
+
+def test_parallel_sweep_from_a_preset(parallel_sweep):
+    workdir, result = parallel_sweep
+    assert result.returncode == 0, result.stderr[-3000:]
+    sweep_id = sweep_id_of(result.stdout)
+    assert sweep_id.startswith("gu_ablation-")
+    parent, children = sweep_runs(workdir, sweep_id)
+    assert parent.info.status == "FINISHED" and parent.data.tags["preset"] == "gu_ablation"
+    assert sorted(run.data.params["model.num_gu"] for run in children.values()) == ["1", "2"]
+    assert all(run.info.status == "FINISHED" for run in children.values())
+    assert list(results(workdir, sweep_id).index) == ["num_gu=1", "num_gu=2", "copy-last (reference)"]
+    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    assert "report/report.html" in {artifact.path for artifact in client.list_artifacts(parent.info.run_id, "report")}
+
+
+def test_a_failing_job_does_not_stop_the_sweep(parallel_sweep):
+    """num_gu=0 fails. num_gu=1 is a configuration the parallel sweep ran (run after it, in its
+    folder): its FINISHED run is reused, not retrained, and moves to this sweep."""
+    workdir, _ = parallel_sweep
+    result = run_cli(["-m", "model.num_gu=0,1", *SWEEP_QUICK], workdir)
+    assert result.returncode == 1, result.stderr[-3000:]
+    assert "1 of 2 jobs failed" in result.stderr and "model.num_gu=0 is invalid" in result.stderr.splitlines()[-1]
+    assert "Traceback" not in result.stderr and "skipped: config_hash" in result.stdout
+    sweep_id = sweep_id_of(result.stdout)
+    parent, children = sweep_runs(workdir, sweep_id)
+    assert parent.info.status == "FAILED"
+    by_status = {run.info.status: run for run in children.values()}
+    assert sorted(by_status) == ["FAILED", "FINISHED"]
+    assert by_status["FAILED"].data.tags["error"].startswith("model.num_gu=0 is invalid")
+    assert by_status["FAILED"].data.params["model.num_gu"] == "0"  # its config is there to see what failed
+    assert by_status["FINISHED"].info.start_time < parent.info.start_time  # the reused run
+    table = results(workdir, sweep_id)
+    assert list(table.index) == ["num_gu=0", "num_gu=1", "copy-last (reference)"]
+    assert table.loc["num_gu=0", "failed"] == 1 and table.loc["num_gu=1", "n"] == 1
+    assert "model.num_gu=0 is invalid" in (workdir / "reports" / sweep_id / "report.md").read_text()
+
+
+@pytest.mark.parametrize("name", ["gu_ablation", "model_comparison", "paper_minimal", "paper_linetracer"])
+def test_presets_compose(make_cfg, name):
+    cfg = make_cfg([f"experiment={name}"])
+    sweeps = cfg.hydra.sweeper.params or {}
+    expected = {
+        "gu_ablation": {"model.num_gu": "1,2,4,8", "seed": "0,1,2"},
+        "model_comparison": {"model": "prednet,afa,concat,convlstm,copylast", "seed": "0,1,2"},
+    }
+    assert dict(sweeps) == expected.get(name, {})
+    if name.startswith("paper_"):
+        assert cfg.model.mlp_hidden == 4 and cfg.optim.lr == 0.001 and (cfg.data.height, cfg.data.width) == (8, 12)
+        assert len(cfg.model.stack_sizes) == {"paper_minimal": 2, "paper_linetracer": 3}[name]
+
+
+def test_preset_forms_and_unknown_preset(capsys):
+    """Both spellings reach Hydra as `experiment=NAME` (the CLI form runs in the parallel test)."""
+    presets = Path(config_dir()) / "experiment"
+    assert sweep.normalise_preset("+experiment=gu_ablation", presets) == "experiment=gu_ablation"
+    assert sweep.normalise_preset("experiment=gu_ablation", presets) == "experiment=gu_ablation"
+    assert sweep.normalise_preset("model.num_gu=1,2", presets) == "model.num_gu=1,2"
+    with pytest.raises(SystemExit) as exit_:
+        sweep.normalise_preset("+experiment=nope", presets)
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.strip().startswith("error: experiment=nope: no such preset")
