@@ -41,3 +41,17 @@ def test_copylast_is_exactly_two_pixels_in_96():
     assert scalars["cf/sensitivity"] == 0  # it ignores the action
     assert scalars["cf/mse"] == pytest.approx(2 / 96, abs=1e-12)
     assert scalars["test/psnr"] == pytest.approx(10 * torch.log10(torch.tensor(96 / 2)).item(), rel=1e-6)
+
+
+@pytest.mark.parametrize("name", ["prednet", "convlstm"])
+def test_action_blind_models_are_insensitive_to_counterfactual_actions(name):
+    """Sensitivity exactly 0, and the other action's frame is predicted no better than the true one."""
+    from models.convlstm import ConvLSTMPredictor
+    from models.prednet import PredNet
+
+    torch.manual_seed(0)
+    model = PredNet(stack_sizes=[1, 8], r_stack_sizes=[8, 8]) if name == "prednet" else ConvLSTMPredictor(hidden_sizes=[8, 8])
+    with torch.no_grad():
+        scalars, curves = evaluate(model)
+    assert scalars["cf/sensitivity"] == 0
+    assert scalars["cf/mse"] >= 0.9 * curves["test/mse_t"][-1]
