@@ -21,6 +21,11 @@ from torch import Tensor, nn
 ACTION_MODES = ("none", "concat")
 
 
+def channels_last(x: Tensor) -> Tensor:
+    """`x` in NHWC memory order (a no-op if it is already): oneDNN's convolutions run faster on it."""
+    return x.contiguous(memory_format=torch.channels_last)
+
+
 class ConvLSTMCell(nn.Module):
     def __init__(self, in_channels: int, hidden: int, kernel_size: int):
         super().__init__()
@@ -29,9 +34,11 @@ class ConvLSTMCell(nn.Module):
 
     def forward(self, x: Tensor, state: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
         h, c = state
-        i, f, o, g = self.gates(torch.cat([x, h], dim=1)).chunk(4, dim=1)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        return torch.sigmoid(o) * torch.tanh(c), c
+        gates = self.gates(channels_last(torch.cat([x, h], dim=1)))
+        i, f, o = torch.sigmoid(gates[:, : 3 * self.hidden]).chunk(3, dim=1)  # the three gates in one pass
+        g = torch.tanh(gates[:, 3 * self.hidden :])
+        c = f * c + i * g
+        return o * torch.tanh(c), c
 
 
 class ConvLSTMPredictor(nn.Module):
@@ -84,16 +91,17 @@ class ConvLSTMPredictor(nn.Module):
         decoded = new_states[-1][0]
         for layer in reversed(range(len(self.decoders))):
             up = F.interpolate(decoded, scale_factor=2, mode="nearest")
-            decoded = F.relu(self.decoders[layer](torch.cat([new_states[layer][0], up], dim=1)))
-        return torch.sigmoid(self.readout(decoded)), new_states
+            decoded = F.relu(self.decoders[layer](channels_last(torch.cat([new_states[layer][0], up], dim=1))))
+        return torch.sigmoid(self.readout(channels_last(decoded))), new_states
 
     def forward(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None) -> Tensor:
         """Predictions x̂_0..x̂_{T-1}; from `extrap_start` on, x̂_{t-1} replaces x_{t-1} as input."""
         batch, steps, _, height, width = frames.shape
         states = []
         for layer, cell in enumerate(self.cells):
-            zeros = frames.new_zeros(batch, cell.hidden, height // 2**layer, width // 2**layer)
+            zeros = channels_last(frames.new_zeros(batch, cell.hidden, height // 2**layer, width // 2**layer))
             states.append((zeros, zeros))
+        frames = frames.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)  # each x_t channels-last
         previous, action = torch.zeros_like(frames[:, 0]), actions.new_zeros(batch, actions.shape[-1])
         predictions = []
         for t in range(steps):
@@ -103,4 +111,4 @@ class ConvLSTMPredictor(nn.Module):
                 action = actions[:, t - 1]
             prediction, states = self.step(previous, action, states)
             predictions.append(prediction)
-        return torch.stack(predictions, dim=1)
+        return torch.stack(predictions, dim=1).contiguous()

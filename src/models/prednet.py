@@ -36,6 +36,26 @@ def hard_sigmoid(x: Tensor) -> Tensor:
     return (0.2 * x + 0.5).clamp(0.0, 1.0)
 
 
+def channels_last(x: Tensor) -> Tensor:
+    """`x` in NHWC memory order (a no-op if it is already): oneDNN's convolutions, forward and
+    backward, run several times faster on it than on NCHW at this project's sizes (bench.perf)."""
+    return x.contiguous(memory_format=torch.channels_last)
+
+
+def satlu(x: Tensor, pixel_max: float) -> Tensor:
+    """Â_0 = min(ReLU(x), pixel_max), with the gradient passed straight through the clip.
+
+    The values are the reference code's. The gradient is not: a plain ReLU gives a pixel whose
+    input is below 0 no gradient, so on sparse frames (the minimal world's one pixel, or a
+    uniform field such as a tiled action) every pixel of Â_0 can go below 0 in the first steps
+    and the model predicts a blank frame forever (measured: action-concat PredNet, 3 seeds of 3
+    on the minimal world). Passed straight through, a clipped pixel still learns from its error
+    E_0, and a blank pixel whose target is blank has no error, so nothing pushes it further down.
+    """
+    clipped = x.clamp(0.0, pixel_max)
+    return x + (clipped - x).detach()
+
+
 class PredNet(nn.Module):
     """PredNet on frames [B, T, C, H, W] in [0, 1]; returns predictions of the same shape."""
 
@@ -117,10 +137,17 @@ class PredNet(nn.Module):
         for layer in range(self.num_layers):
             h, w = height // 2**layer, width // 2**layer
             r = self.r_stack_sizes[layer]
-            state["R"].append(like.new_zeros(batch, r, h, w))
+            state["R"].append(channels_last(like.new_zeros(batch, r, h, w)))
             state["c"].append(like.new_zeros(batch, self.num_units, r, h, w))
-            state["E"].append(like.new_zeros(batch, 2 * self.stack_sizes[layer], h, w))
+            state["E"].append(channels_last(like.new_zeros(batch, 2 * self.stack_sizes[layer], h, w)))
         return state
+
+    def mix_units(self, layer: int, action: Tensor, units: Tensor) -> Tensor:
+        """R_l: the units' outputs [B, units, R, H, W] weighted by `unit_weights` and summed."""
+        if getattr(self.unit_weights, "__func__", None) is PredNet.unit_weights:
+            return units[:, 0]  # PredNet's own hook: one unit of weight 1
+        weights = self.unit_weights(layer, action)  # [B, units]
+        return torch.einsum("bu,burhw->brhw", weights, units)
 
     def step(self, frame: Tensor | None, action: Tensor, state: dict[str, list[Tensor]]) -> tuple[Tensor, dict, list[Tensor]]:
         """One time step: x_t and a_{t-1} in, (x̂_t, new state, per-layer mean errors) out.
@@ -132,40 +159,43 @@ class PredNet(nn.Module):
         R_new, c_new, units_out = [None] * self.num_layers, [None] * self.num_layers, [None] * self.num_layers
         for layer in reversed(range(self.num_layers)):  # generative pass, top-down
             R_prev = state["R"][layer]
-            inputs = [state["E"][layer], R_prev] + self.cell_extra_input(action, *R_prev.shape[-2:])
+            b, _, h, w = R_prev.shape
+            inputs = [state["E"][layer], R_prev] + self.cell_extra_input(action, h, w)
             if layer < self.num_layers - 1:
                 inputs.append(F.interpolate(R_new[layer + 1], scale_factor=2, mode="nearest"))
-            gates = self.cells[layer](torch.cat(inputs, dim=1))
-            b, _, h, w = gates.shape
+            gates = self.cells[layer](channels_last(torch.cat(inputs, dim=1)))
             gates = gates.view(b, 4, self.num_units, self.r_stack_sizes[layer], h, w)
-            i, f, o = hard_sigmoid(gates[:, 0]), hard_sigmoid(gates[:, 1]), hard_sigmoid(gates[:, 2])
+            i, f, o = hard_sigmoid(gates[:, :3]).unbind(dim=1)  # the three gates in one pass
             g = torch.tanh(gates[:, 3])
             c_new[layer] = f * state["c"][layer] + i * g
             units_out[layer] = o * torch.tanh(c_new[layer])  # [B, units, R, H, W]
-            weights = self.unit_weights(layer, action)  # [B, units]
-            R_new[layer] = torch.einsum("bu,burhw->brhw", weights, units_out[layer])
+            R_new[layer] = self.mix_units(layer, action, units_out[layer])
 
         E_new, layer_errors = [None] * self.num_layers, []
         for layer in range(self.num_layers):  # discriminative pass, bottom-up
-            A_hat = F.relu(self.ahat_convs[layer](R_new[layer]))
+            A_hat_input = self.ahat_convs[layer](channels_last(R_new[layer]))
             if layer == 0:
-                prediction = A_hat = A_hat.clamp(max=self.pixel_max)
+                prediction = A_hat = satlu(A_hat_input, self.pixel_max)
                 A = prediction if frame is None else frame
-            E_new[layer] = torch.cat([F.relu(A - A_hat), F.relu(A_hat - A)], dim=1)
+            else:
+                A_hat = F.relu(A_hat_input)
+            E_new[layer] = channels_last(F.relu(torch.cat([A - A_hat, A_hat - A], dim=1)))  # [ReLU(A - Â); ReLU(Â - A)]
             layer_errors.append(E_new[layer].pow(self.error_power).mean(dim=(1, 2, 3)))
             if layer < self.num_layers - 1:
-                A = F.max_pool2d(F.relu(self.a_convs[layer](E_new[layer])), 2)
+                A = F.max_pool2d(F.relu(self.a_convs[layer](channels_last(E_new[layer]))), 2)
         return prediction, {"R": R_new, "c": c_new, "E": E_new, "units": units_out}, layer_errors
 
-    def run(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None) -> tuple[Tensor, Tensor, list]:
+    def run(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None, keep_states: bool = True) -> tuple[Tensor, Tensor, list]:
         """Predictions [B,T,C,H,W], errors [B,T,layers], and each step's state.
 
         From step `extrap_start` on, the model's own prediction x̂_t replaces x_t as input
         (Lotter et al.'s extrapolation mode), so x̂_t for t > extrap_start never sees
-        x_{extrap_start} or later. Actions stay the true ones.
+        x_{extrap_start} or later. Actions stay the true ones. With `keep_states=False` the list
+        of states is empty (the training loss and `forward` need none).
         """
         batch, steps, _, height, width = frames.shape
         state = self.initial_state(batch, height, width, frames)
+        frames = frames.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)  # each x_t channels-last
         no_action = actions.new_zeros(batch, actions.shape[-1])
         predictions, errors, states = [], [], []
         for t in range(steps):
@@ -174,13 +204,14 @@ class PredNet(nn.Module):
             prediction, state, layer_errors = self.step(None if closed_loop else frames[:, t], prev_action, state)
             predictions.append(prediction)
             errors.append(torch.stack(layer_errors, dim=1))
-            states.append(state)
-        return torch.stack(predictions, dim=1), torch.stack(errors, dim=1), states
+            if keep_states:
+                states.append(state)
+        return torch.stack(predictions, dim=1).contiguous(), torch.stack(errors, dim=1), states
 
     def forward(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None) -> Tensor:
-        return self.run(frames, actions, extrap_start)[0]
+        return self.run(frames, actions, extrap_start, keep_states=False)[0]
 
     def loss(self, frames: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
         """PredNet's training loss (weighted error units, t >= 1) and the predictions."""
-        predictions, errors, _ = self.run(frames, actions)
+        predictions, errors, _ = self.run(frames, actions, keep_states=False)
         return (errors[:, 1:] * self.layer_loss_weights).sum(dim=-1).mean(), predictions
