@@ -73,6 +73,7 @@ class ConvLSTMPredictor(nn.Module):
             for layer in range(len(hidden_sizes) - 1)
         )
         self.readout = nn.Conv2d(hidden_sizes[0], channels, 1)
+        self.to(memory_format=torch.channels_last)  # the weights too, or every convolution converts them
 
     def with_action(self, x: Tensor, action: Tensor) -> Tensor:
         if not self.action_channels:

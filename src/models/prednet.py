@@ -117,6 +117,7 @@ class PredNet(nn.Module):
             # from the first step: its ReLU is dead and the model predicts a blank frame forever.
             nn.init.xavier_uniform_(conv.weight)
             nn.init.zeros_(conv.bias)
+        self.to(memory_format=torch.channels_last)  # the weights too, or every convolution converts them
 
     # Hooks for action conditioning; PredNet itself ignores the action.
     def cell_extra_channels(self) -> int:
