@@ -128,9 +128,10 @@ class PredNet(nn.Module):
         """Extra maps [B, c, height, width] for a layer's ConvLSTM input, from a_{t-1}."""
         return []
 
-    def unit_weights(self, layer: int, action: Tensor) -> Tensor:
-        """Weights [B, num_units] of the layer's ConvLSTM units, from a_{t-1}."""
-        return action.new_ones(action.shape[0], self.num_units)
+    def unit_weights(self, layer: int, action: Tensor) -> Tensor | None:
+        """Weights [B, num_units] of the layer's ConvLSTM units, from a_{t-1}; None is PredNet's
+        single unit of weight 1."""
+        return None
 
     def initial_state(self, batch: int, height: int, width: int, like: Tensor) -> dict[str, list[Tensor]]:
         """Zero R, cell, E for every layer at the resolution of that layer."""
@@ -145,9 +146,9 @@ class PredNet(nn.Module):
 
     def mix_units(self, layer: int, action: Tensor, units: Tensor) -> Tensor:
         """R_l: the units' outputs [B, units, R, H, W] weighted by `unit_weights` and summed."""
-        if getattr(self.unit_weights, "__func__", None) is PredNet.unit_weights:
-            return units[:, 0]  # PredNet's own hook: one unit of weight 1
         weights = self.unit_weights(layer, action)  # [B, units]
+        if weights is None:
+            return units[:, 0]
         return torch.einsum("bu,burhw->brhw", weights, units)
 
     def step(self, frame: Tensor | None, action: Tensor, state: dict[str, list[Tensor]]) -> tuple[Tensor, dict, list[Tensor]]:
