@@ -78,9 +78,9 @@ TARGETS = {  # (description, comparison, value)
 # A short default run for the harness-overhead row and the sweep row.
 HARNESS_OVERRIDES = ["model=afa", "data=minimal", "trainer.max_epochs=1", "+trainer.enable_progress_bar=false"]
 SWEEP_OVERRIDES = [
-    "model=afa", "seed=0,1,2,3", "threads=1", "force=true", "trainer.max_epochs=1", "+trainer.enable_progress_bar=false",
-    "data.num_sequences.train=512", "data.num_sequences.val=64", "data.num_sequences.test=128",
-]  # fmt: skip
+    "model=afa", "seed=0,1,2,3", "threads=1", "force=true", "trainer.max_epochs=2", "+trainer.enable_progress_bar=false",
+    "data.num_sequences.train=1024", "data.num_sequences.val=64", "data.num_sequences.test=128",
+]  # fmt: skip: jobs of about 20 s each on one core, a short but not trivial training
 
 
 def default_epochs() -> int:
@@ -612,10 +612,18 @@ def markdown(report: dict) -> str:
         f"python {meta['python']}. 1-minute load average: {meta['load_start']:.2f} at start, {meta['load_end']:.2f} at end. "
         f"Took {meta['duration_s']:.0f} s. Command: `{meta['command']}`",
         "",
-        "Medians of individually timed steps after warm-up; CPU/wall is the process CPU time per step over its wall "
-        "time (about the thread count when the step had the cores to itself).",
+        "Medians of individually timed steps after warm-up (best: the fastest step); CPU/wall is the process CPU time "
+        "per step over its wall time (about the thread count when the step had the cores to itself).",
         "",
     ]
+    if max(meta["load_start"], meta["load_end"]) > meta["cores"]:
+        lines += [
+            f"**The load average exceeded the {meta['cores']} cores.** Neighbours' work slows every row, and steps "
+            "with many small operations on more than one thread the most: each parallel region waits until all its "
+            "threads have been given a time slice. Compare such rows only with rows measured under a similar load, "
+            "or rerun with `--threads 1` and compare CPU s/step.",
+            "",
+        ]
     peaks = report.get("matmul_peak", [])
     if peaks:
         values = [p["gflop_per_s"] for p in peaks]
@@ -624,12 +632,12 @@ def markdown(report: dict) -> str:
         lines += [
             "## Training step (forward + backward + Adam)",
             "",
-            "| model | size | batch x T | s/step | seq/s | GFLOP/step | GFLOP/s | % of peak | CPU s/step | CPU/wall | load |",
-            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| model | size | batch x T | s/step | best s/step | seq/s | GFLOP/step | GFLOP/s | % of peak | CPU s/step | CPU/wall | load |",
+            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
         ]
         for r in report["train_step"]:
             lines.append(
-                f"| {r['model']} | {r['size']} | {r['batch']} x {r['seq_len']} | {r['step_s']:.4g} | {r['seq_per_s']:.4g} | "
+                f"| {r['model']} | {r['size']} | {r['batch']} x {r['seq_len']} | {r['step_s']:.4g} | {r['step_min_s']:.4g} | {r['seq_per_s']:.4g} | "
                 f"{r['gflop_per_step']:.3g} | {r['gflop_per_s']:.3g} | {r['peak_fraction']:.0%} | {r['cpu_s']:.4g} | {r['cpu_per_wall']:.2f} | "
                 f"{r['load_start']:.2f}-{r['load_end']:.2f} |"
             )
