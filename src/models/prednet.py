@@ -165,13 +165,15 @@ class PredNet(nn.Module):
             inputs = [state["E"][layer], R_prev] + self.cell_extra_input(action, h, w)
             if layer < self.num_layers - 1:
                 inputs.append(F.interpolate(R_new[layer + 1], scale_factor=2, mode="nearest"))
-            gates = self.cells[layer](channels_last(torch.cat(inputs, dim=1)))
+            # The convolution runs channels-last; the gate arithmetic on NCHW, where each gate is one
+            # block of memory (strided channels-last slices make it and its gradients slower).
+            gates = self.cells[layer](channels_last(torch.cat(inputs, dim=1))).contiguous()
             gates = gates.view(b, 4, self.num_units, self.r_stack_sizes[layer], h, w)
             i, f, o = hard_sigmoid(gates[:, :3]).unbind(dim=1)  # the three gates in one pass
             g = torch.tanh(gates[:, 3])
             c_new[layer] = f * state["c"][layer] + i * g
             units_out[layer] = o * torch.tanh(c_new[layer])  # [B, units, R, H, W]
-            R_new[layer] = self.mix_units(layer, action, units_out[layer])
+            R_new[layer] = channels_last(self.mix_units(layer, action, units_out[layer]))
 
         E_new, layer_errors = [None] * self.num_layers, []
         for layer in range(self.num_layers):  # discriminative pass, bottom-up
