@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 from mlflow.tracking import MlflowClient
 
+from bench.app import prepare
+from bench.errors import ConfigError
 from conftest import QUICK, run_cli
 
 
@@ -45,24 +49,66 @@ def test_copylast_run_is_the_zero_line(workdir):
     assert run.data.metrics["params"] == 0
 
 
+# Every bad input of issue 6 and the start of the one line it ends with (after "error: "). They are
+# checked in-process (app.prepare is what `python -m bench` runs before it writes anything); the
+# CLI tests below check the exit code, the one line and HYDRA_FULL_ERROR on a few of them.
+BAD_INPUTS = [
+    (["model.num_gu=0"], "model.num_gu=0 is invalid: use 1 or more"),
+    (["model.mlp_hidden=0"], "model.mlp_hidden=0 is invalid: use 1 or more"),
+    (["model.gate=tanh"], "model.gate='tanh' is unknown: use one of softmax, sigmoid, linear"),
+    (["optim.lr=0"], "optim.lr=0 is invalid: use a positive"),
+    (["optim.lr=-0.001"], "optim.lr=-0.001 is invalid: use a positive"),
+    (["data.batch_size=0"], "data.batch_size=0 is invalid: use 1 or more"),
+    (["data.seq_len=1"], "data.seq_len=1 is too short"),
+    (["eval.context=10"], "eval.context=10 must be at least 1 and below data.seq_len=10: lower eval.context"),
+    (["data.height=9"], "model.height=9 does not divide by 2^(layers-1) = 2"),
+    (["model.stack_sizes=[1,16,32]"], "model.stack_sizes=[1, 16, 32] and r_stack_sizes=[16, 16] differ in length"),
+    (["model.stack_sizes=[3,16]"], "model.stack_sizes[0]=3 must equal the data's channel count (1): set model.stack_sizes[0]=1"),
+    (["data.num_sequences.train=16"], "data.num_sequences.train=16 is smaller than one batch (batch_size=32)"),
+    (["data=linetracer", "data.episodes.train=1", "data.batch_size=64"], "data.episodes.train=1 gives"),
+    (["tracking.uri=http://127.0.0.1:9"], "tracking.uri=http://127.0.0.1:9 is unreachable"),
+    (["tracking.uri=file:./mlruns"], "tracking.uri=file:./mlruns is MLflow's retired file store: use tracking.uri=sqlite:///mlflow.db"),
+    (["tracking.uri=./mlruns"], "tracking.uri=./mlruns is MLflow's retired file store"),
+    (["data=linetracer", "data.cache_dir=/proc/bench-cache"], "data.cache_dir='/proc/bench-cache' is not a writable folder"),
+]
+
+
+@pytest.mark.parametrize("overrides, message", BAD_INPUTS, ids=[" ".join(o) for o, _ in BAD_INPUTS])
+def test_bad_input_names_the_key_and_the_fix(workdir, make_cfg, monkeypatch, overrides, message):
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    cfg = make_cfg(overrides)
+    with pytest.raises(ConfigError) as error:
+        prepare(cfg)
+    line = str(error.value)
+    assert line.startswith(message) and "\n" not in line and ": " in line, line  # <key>=<value> ...: <fix>
+    assert list(workdir.iterdir()) == []  # nothing half-written: no mlflow.db, no checkpoints, no data
+
+
+def test_unreachable_server_answers_within_30_s(make_cfg):
+    cfg = make_cfg(["tracking.uri=http://10.255.255.1:5000"])  # unroutable: the connection hangs until the timeout
+    started = time.monotonic()
+    with pytest.raises(ConfigError, match=r"^tracking.uri=http://10.255.255.1:5000 is unreachable .*: start the MLflow server"):
+        prepare(cfg)
+    assert time.monotonic() - started < 30
+
+
 @pytest.mark.parametrize(
-    "overrides, key",
+    "args, line",
     [
-        (["model.num_gu=0"], "model.num_gu=0"),
-        (["data.height=9"], "model.height=9"),
-        (["model.stack_sizes=[1,16,32]"], "model.stack_sizes"),
-        (["data.seq_len=1"], "data.seq_len=1"),
-        (["tracking.uri=http://127.0.0.1:9"], "tracking.uri=http://127.0.0.1:9"),
-        (["optim.lr=0"], "optim.lr=0"),
-        (["eval.context=10"], "eval.context=10"),
-        (["model.stack_sizes=[3,16]"], "model.stack_sizes[0]=3"),
-        (["tracking.uri=file:./mlruns"], "tracking.uri=file:./mlruns"),
+        (["model.mlp_hidden=0"], "error: model.mlp_hidden=0 is invalid: use 1 or more hidden units (the paper uses 4)"),
+        (["+experiment=nope"], "error: experiment=nope: no such preset in conf/experiment/; choose one of: gu_ablation,"),
     ],
 )
-def test_bad_input_is_one_line_naming_the_key(workdir, overrides, key):
-    result = run_cli(overrides, workdir, timeout=120)  # a guard against hanging, not a timing
+def test_bad_input_on_the_command_line(workdir, args, line):
+    result = run_cli(args, workdir, timeout=120)  # a guard against hanging, not a timing
     assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert lines[-1].startswith("error: ") and key in lines[-1], result.stderr[-2000:]
-    assert "Traceback" not in result.stderr
-    assert not (workdir / "mlflow.db").exists() or "tracking.uri" in key  # nothing half-written
+    assert result.stderr.strip().splitlines() == [result.stderr.strip().splitlines()[-1]], result.stderr[-2000:]
+    assert result.stderr.strip().startswith(line) and "Traceback" not in result.stderr
+    assert {path.name for path in workdir.iterdir()} <= {"outputs"}  # Hydra's job log only: no mlflow.db, no checkpoints
+
+
+def test_hydra_full_error_shows_the_traceback(workdir):
+    result = run_cli(["model.num_gu=0"], workdir, timeout=120, env={"HYDRA_FULL_ERROR": "1"})
+    assert result.returncode != 0
+    assert "Traceback" in result.stderr and "num_gu=0 is invalid" in result.stderr
+    assert not (workdir / "mlflow.db").exists()

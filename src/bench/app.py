@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import logging
 import os
 import sys
@@ -15,7 +17,6 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
-from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -23,7 +24,7 @@ from bench import figures, sweep
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.task import PredictionTask
-from bench.tracking import RunLogger, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, retry_locked, ui_command
+from bench.tracking import RunLogger, RetryingClient, check_uri, client as mlflow_client, config_hash, ensure_experiment, git_sha, log_config, log_results, ui_command
 
 log = logging.getLogger("bench")
 
@@ -105,27 +106,60 @@ def run_name(tags: dict[str, str]) -> str:
     return f"{tags['model']}-{tags['data']}-s{tags['seed']}"
 
 
+def prepare(cfg: DictConfig):
+    """(datamodule set up, model), or ConfigError naming the key of the first bad setting.
+
+    Every check comes before anything is written: the tracking URI, then each component's own
+    checks when it is constructed (src/models, src/data raise ValueError naming their key), then
+    the settings that involve several (check_settings); only then the data is generated (or read
+    from its cache), and MLflow is not touched at all."""
+    check_uri(cfg.tracking.uri)
+    datamodule = build("data", cfg.data)
+    model = build("model", cfg.model, action_dim=datamodule.action_dim)
+    check_settings(cfg, datamodule, model)
+    try:
+        datamodule.setup()
+    except ValueError as error:  # checks that need the generated data (line tracer: windows per split)
+        raise ConfigError.from_component("data", error) from error
+    return datamodule, model
+
+
+@contextlib.contextmanager
+def config_lock(checkpoints: Path):
+    """Hold an exclusive lock on one configuration while it runs, so that two processes with the same
+    config_hash (two sweeps at once) never train into one checkpoint folder: the second waits, then
+    finds the first's run FINISHED and skips it. The kernel drops the lock when its holder dies
+    (kill -9), so a RUNNING run whose lock is free was killed, and is resumed."""
+    checkpoints.parent.mkdir(parents=True, exist_ok=True)
+    with open(checkpoints.parent / f"{checkpoints.name}.lock", "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info("config_hash %s is running in another process; waiting for it", checkpoints.name)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
+
+
 def train(cfg: DictConfig) -> dict[str, float]:
     """One run: returns the logged scalars. Raises ConfigError before anything is written."""
     uri = cfg.tracking.uri
-    check_uri(uri)
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
     L.seed_everything(cfg.seed, workers=True, verbose=False)
-    datamodule = build("data", cfg.data)
-    try:
-        datamodule.setup()
-    except ValueError as error:
-        raise ConfigError.from_component("data", error) from error
-    model = build("model", cfg.model, action_dim=datamodule.action_dim)
-    check_settings(cfg, datamodule, model)
+    datamodule, model = prepare(cfg)
     evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets)
     task = PredictionTask(model, instantiate(cfg.optim), evaluation)
 
-    client = MlflowClient(tracking_uri=uri)
+    client = mlflow_client(uri)
     experiment_id = ensure_experiment(uri, cfg.tracking.experiment)
     tags = {**run_tags(cfg), "data_hash": datamodule.data_hash}
     checkpoints = Path(cfg.checkpoint_dir) / tags["config_hash"]
+    with config_lock(checkpoints):
+        return train_locked(cfg, datamodule, task, client, experiment_id, tags, checkpoints)
+
+
+def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: str, tags: dict[str, str], checkpoints: Path):
+    uri = cfg.tracking.uri
     previous = latest_run(client, experiment_id, tags["config_hash"])
     if previous is not None and previous.info.status == "FINISHED" and not cfg.force:
         print(
@@ -157,17 +191,15 @@ def train(cfg: DictConfig) -> dict[str, float]:
     return scalars
 
 
-def latest_run(client: MlflowClient, experiment_id: str, config_hash: str):
+def latest_run(client: RetryingClient, experiment_id: str, config_hash: str):
     """The newest run of this configuration in the experiment, or None."""
-    runs = retry_locked(
-        lambda: client.search_runs(
-            [experiment_id], filter_string=f"tags.config_hash = '{config_hash}'", order_by=["attributes.start_time DESC"], max_results=1
-        )
+    runs = client.search_runs(
+        [experiment_id], filter_string=f"tags.config_hash = '{config_hash}'", order_by=["attributes.start_time DESC"], max_results=1
     )
     return runs[0] if runs else None
 
 
-def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: MlflowClient, run_id: str, checkpoints: Path, resume: Path | None):
+def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClient, run_id: str, checkpoints: Path, resume: Path | None):
     """Train (from `resume` if given), test, log; returns the scalars."""
     logger = RunLogger(tracking_uri=cfg.tracking.uri, run_id=run_id)
     if resume is None:
@@ -198,7 +230,7 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: MlflowClient
     return scalars
 
 
-def log_artifacts(client: MlflowClient, run_id: str, model, datamodule, curves: dict[str, list[float]]) -> None:
+def log_artifacts(client: RetryingClient, run_id: str, model, datamodule, curves: dict[str, list[float]]) -> None:
     import matplotlib.pyplot as plt
     import pandas as pd
 
@@ -234,7 +266,7 @@ def sweep_job(cfg: DictConfig) -> float | None:
     and an error is recorded on a FAILED run instead of raised, so that the other jobs still run;
     the sweep exits non-zero at its end (bench.sweep)."""
     started_ms = int(time.time() * 1000)
-    client = MlflowClient(tracking_uri=cfg.tracking.uri)
+    client = mlflow_client(cfg.tracking.uri)
     experiment_id = ensure_experiment(cfg.tracking.uri, cfg.tracking.experiment)
     tags = run_tags(cfg)
     try:

@@ -18,6 +18,7 @@ import contextlib
 import functools
 import logging
 import os
+import secrets
 import shlex
 import sys
 import time
@@ -27,12 +28,11 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from mlflow.entities import RunTag
-from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig
 
 from bench import report
 from bench.errors import ConfigError
-from bench.tracking import check_uri, ensure_experiment, git_sha, redact, retry_locked, ui_command
+from bench.tracking import check_uri, client as mlflow_client, ensure_experiment, git_sha, redact, retry_locked, ui_command
 
 log = logging.getLogger("bench")
 
@@ -66,7 +66,7 @@ def one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {first[0] if first else ''}"[:500]
 
 
-def join(client: MlflowClient, run_id: str, error: BaseException | None = None) -> None:
+def join(client, run_id: str, error: BaseException | None = None) -> None:
     """Tag run `run_id` as this job's (it may be a run reused or resumed from an earlier sweep: it
     moves to this one) and, if the job failed, with its one-line `error`."""
     tags = job_tags() | ({"error": one_line(error)} if error is not None else {})
@@ -139,7 +139,8 @@ class SweepCallback(Callback):
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
         uri = config.tracking.uri
         preset = config.hydra.runtime.choices.get("experiment")
-        self.sweep_id = f"{preset or 'sweep'}-{time.strftime('%Y%m%d-%H%M%S')}"
+        # the random part keeps two sweeps started in the same second apart (runs, report folders)
+        self.sweep_id = f"{preset or 'sweep'}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
         with stop_on_error():
             check_uri(uri)
             self.experiment_id = ensure_experiment(uri, config.tracking.experiment)  # creates the database, once, here
@@ -150,7 +151,7 @@ class SweepCallback(Callback):
                 "git_sha": git_sha(),
                 **({"preset": preset} if preset else {}),
             }
-            self.parent_id = MlflowClient(tracking_uri=uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
+            self.parent_id = mlflow_client(uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
         os.environ[SWEEP_ID], os.environ[PARENT_RUN_ID] = self.sweep_id, self.parent_id
         print(f"sweep {self.sweep_id}: MLflow parent run {self.parent_id}; the report goes to {Path(self.reports_dir) / self.sweep_id}/", flush=True)
 
@@ -158,7 +159,7 @@ class SweepCallback(Callback):
         for name in (SWEEP_ID, PARENT_RUN_ID):
             os.environ.pop(name, None)
         uri = config.tracking.uri
-        client = MlflowClient(tracking_uri=uri)
+        client = mlflow_client(uri)
         folder = self.write_report(uri)
         runs = client.search_runs([self.experiment_id], f"tags.sweep_id = '{self.sweep_id}'", max_results=50000)
         jobs = [run for run in runs if run.info.run_id != self.parent_id]

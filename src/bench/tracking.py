@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import functools
 import hashlib
 import json
 import os
+import random
 import re
+import sqlite3
 import subprocess
+import tempfile
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -18,8 +25,22 @@ from lightning.pytorch.loggers import MLFlowLogger
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig, OmegaConf
+from sqlalchemy import event
+from sqlalchemy.engine import Engine
 
 from bench.errors import ConfigError
+
+# How long one SQLite statement waits for another process's write lock before it raises
+# "database is locked" (Python's default is 5 s); retry_locked then retries the whole call.
+SQLITE_BUSY_TIMEOUT_MS = 30_000
+LOCKED = ("database is locked", "database table is locked")
+
+
+@event.listens_for(Engine, "connect")
+def _wait_for_sqlite_locks(connection, _record) -> None:
+    """Every SQLite connection MLflow opens in this process waits for locks instead of failing."""
+    if isinstance(connection, sqlite3.Connection):
+        connection.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
 
 # Keys that never change a run's result; left out of config_hash.
 UNHASHED_KEYS = ("tracking", "force", "threads", "checkpoint_dir")
@@ -54,15 +75,70 @@ def ui_command(uri: str) -> str:
     return f"mlflow ui --backend-store-uri {uri}"
 
 
-def retry_locked(call, attempts: int = 8):
-    """Run `call`, retrying with backoff while SQLite says the database is locked."""
-    for attempt in range(attempts):
+_retrying = threading.local()
+
+
+def retry_locked(call, attempts: int = 10):
+    """Run `call`, retrying with jittered exponential backoff (0.1 s doubling, at most 5 s; about
+    half a minute in all) while SQLite says the database is locked. Nested calls (a RetryingClient
+    inside retry_locked) retry only at the outermost level."""
+    if getattr(_retrying, "active", False):
+        return call()
+    _retrying.active = True
+    try:
+        for attempt in range(attempts):
+            try:
+                return call()
+            except Exception as error:  # MLflow wraps SQLAlchemy's OperationalError in MlflowException
+                if not any(text in str(error) for text in LOCKED) or attempt == attempts - 1:
+                    raise
+                time.sleep(min(0.1 * 2**attempt, 5.0) * (0.5 + random.random()))
+    finally:
+        _retrying.active = False
+
+
+class RetryingClient:
+    """An MlflowClient whose every call goes through retry_locked: parallel jobs (joblib workers,
+    two sweeps at once) share one SQLite file, and any write can meet another's lock."""
+
+    def __init__(self, tracking_uri: str):
+        self._client = MlflowClient(tracking_uri=tracking_uri)
+
+    def __getattr__(self, name: str):
+        attribute = getattr(self._client, name)
+        if not callable(attribute):
+            return attribute
+
+        @functools.wraps(attribute)
+        def call(*args, **kwargs):
+            return retry_locked(lambda: attribute(*args, **kwargs))
+
+        return call
+
+
+def client(uri: str) -> RetryingClient:
+    return RetryingClient(uri)
+
+
+@contextlib.contextmanager
+def sqlite_init_lock(uri: str):
+    """Hold a machine-wide lock for the SQLite file of `uri` (a no-op for other URIs).
+
+    MLflow creates its tables (an Alembic migration) on first use, and processes that open a new
+    file at the same moment race in it; under this lock the first creates them, the others find
+    them. The lock file lives in the temporary folder, keyed by the database's absolute path.
+    """
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    path = Path(uri[len("sqlite:///") :].split("?")[0]).expanduser().resolve()
+    name = hashlib.sha256(str(path).encode()).hexdigest()[:16]
+    with open(Path(tempfile.gettempdir()) / f"bench-mlflow-{name}.lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
         try:
-            return call()
-        except Exception as error:  # MLflow wraps SQLAlchemy's OperationalError in MlflowException
-            if "database is locked" not in str(error) or attempt == attempts - 1:
-                raise
-            time.sleep(0.1 * 2**attempt)
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def ensure_experiment(uri: str, name: str) -> str:
@@ -78,7 +154,8 @@ def ensure_experiment(uri: str, name: str) -> str:
         except mlflow.exceptions.MlflowException:  # created meanwhile by a parallel job
             return client.get_experiment_by_name(name).experiment_id
 
-    return retry_locked(get_or_create)
+    with sqlite_init_lock(uri):  # the first call in a process may create the database
+        return retry_locked(get_or_create)
 
 
 def config_hash(cfg: DictConfig) -> str:
@@ -104,6 +181,10 @@ class RunLogger(MLFlowLogger):
     Lightning would mark the run FINISHED when `fit` ends, before the evaluation has run; the
     harness sets the final status itself (FINISHED, or FAILED if anything raised).
     """
+
+    def __init__(self, tracking_uri: str, run_id: str, **kwargs):
+        super().__init__(tracking_uri=tracking_uri, run_id=run_id, **kwargs)
+        self._mlflow_client = RetryingClient(tracking_uri)  # its log_batch calls meet parallel jobs' locks too
 
     def finalize(self, status: str = "success") -> None:
         pass
