@@ -73,3 +73,27 @@ def test_non_finite_loss_fails_the_run(workdir):
     assert result.returncode != 0
     assert "train/loss is nan" in result.stderr or "train/loss is inf" in result.stderr
     assert runs(workdir)[0].info.status == "FAILED"
+
+
+def test_two_sweeps_at_once_into_one_new_database(workdir):
+    """Both sweeps start on a database that does not exist yet (MLflow's table creation races
+    there without bench.tracking.sqlite_init_lock), their jobs write in parallel (SQLite busy
+    timeout plus retry_locked), and each configuration is trained once: the job of the other
+    sweep waits for it (app.config_lock) and is skipped with the usual line."""
+    quick = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
+    args = ["-m", "model=copylast,prednet", "seed=0", *quick]  # basic launcher: one process a sweep (joblib: the demo in README)
+    command = [sys.executable, "-m", "bench", *args]
+    sweeps = [subprocess.Popen(command, cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outputs = [process.communicate(timeout=300) for process in sweeps]
+    for process, (stdout, stderr) in zip(sweeps, outputs):
+        assert process.returncode == 0, stderr[-3000:]
+    logs = "".join(stdout + stderr for stdout, stderr in outputs)
+    logs += "".join(path.read_text() for path in workdir.glob("multirun/**/*.log"))
+    assert "database is locked" not in logs and "already exists" not in logs
+    assert logs.count("skipped: config_hash") == 2  # the second job of each configuration
+    everything = runs(workdir)
+    parents = [run for run in everything if run.data.tags.get("sweep_parent") == "true"]
+    jobs = [run for run in everything if run not in parents]
+    assert len(parents) == 2 and len({run.data.tags["sweep_id"] for run in parents}) == 2
+    assert sorted(run.data.tags["model"] for run in jobs) == ["copylast", "prednet"]
+    assert all(run.info.status == "FINISHED" for run in everything)

@@ -49,12 +49,12 @@ UNHASHED_KEYS = ("tracking", "force", "threads", "checkpoint_dir")
 def check_uri(uri: str) -> None:
     """Refuse a URI that cannot work, fast and with the fix, before anything is trained."""
     if uri.startswith(("http://", "https://")):
-        try:
-            urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=5).close()
+        try:  # without user:password@, which urllib cannot parse and which must not be shown
+            urllib.request.urlopen(redact(uri).rstrip("/") + "/health", timeout=5).close()
         except (urllib.error.URLError, OSError) as error:
             reason = getattr(error, "reason", error)
             raise ConfigError(
-                f"tracking.uri={uri} is unreachable ({reason}): start the MLflow server or use tracking.uri=sqlite:///mlflow.db"
+                f"tracking.uri={redact(uri)} is unreachable ({reason}): start the MLflow server or use tracking.uri=sqlite:///mlflow.db"
             ) from None
     elif uri.startswith("sqlite:///"):
         folder = Path(uri[len("sqlite:///") :]).expanduser().resolve().parent
@@ -102,7 +102,8 @@ class RetryingClient:
     two sweeps at once) share one SQLite file, and any write can meet another's lock."""
 
     def __init__(self, tracking_uri: str):
-        self._client = MlflowClient(tracking_uri=tracking_uri)
+        with sqlite_init_lock(tracking_uri):  # MlflowClient() opens the store, creating a new database
+            self._client = MlflowClient(tracking_uri=tracking_uri)
 
     def __getattr__(self, name: str):
         attribute = getattr(self._client, name)
@@ -143,7 +144,7 @@ def sqlite_init_lock(uri: str):
 
 def ensure_experiment(uri: str, name: str) -> str:
     """The id of experiment `name` at `uri`, created (with the database) if needed."""
-    client = MlflowClient(tracking_uri=uri)
+    client = RetryingClient(uri)
 
     def get_or_create() -> str:
         experiment = client.get_experiment_by_name(name)
@@ -151,11 +152,12 @@ def ensure_experiment(uri: str, name: str) -> str:
             return experiment.experiment_id
         try:
             return client.create_experiment(name)
-        except mlflow.exceptions.MlflowException:  # created meanwhile by a parallel job
+        except mlflow.exceptions.MlflowException as error:  # created meanwhile by a parallel job
+            if any(text in str(error) for text in LOCKED):
+                raise  # retry_locked tries again
             return client.get_experiment_by_name(name).experiment_id
 
-    with sqlite_init_lock(uri):  # the first call in a process may create the database
-        return retry_locked(get_or_create)
+    return retry_locked(get_or_create)
 
 
 def config_hash(cfg: DictConfig) -> str:
@@ -183,7 +185,8 @@ class RunLogger(MLFlowLogger):
     """
 
     def __init__(self, tracking_uri: str, run_id: str, **kwargs):
-        super().__init__(tracking_uri=tracking_uri, run_id=run_id, **kwargs)
+        with sqlite_init_lock(tracking_uri):
+            super().__init__(tracking_uri=tracking_uri, run_id=run_id, **kwargs)
         self._mlflow_client = RetryingClient(tracking_uri)  # its log_batch calls meet parallel jobs' locks too
 
     def finalize(self, status: str = "success") -> None:
