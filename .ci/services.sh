@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Services for tests/test_server.py: PostgreSQL's binaries (initdb, pg_ctl, postgres). The test
+# starts its own throwaway cluster (in a temporary folder, on a free loopback port, as an
+# unprivileged user when run as root) and its own `mlflow server`, and stops both.
+# Installs Debian's `postgresql` package only when the binaries are missing, and exports
+# BENCH_PG_BIN (the folder holding them) when sourced, as .ci/run does.
+set -euo pipefail
+
+find_pg_bin() {
+    local dir
+    for dir in "${BENCH_PG_BIN:-}" "$(dirname "$(command -v initdb 2>/dev/null || echo /nonexistent/initdb)")" \
+        $(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -t/ -k4 -n -r); do
+        if [ -n "$dir" ] && [ -x "$dir/initdb" ] && [ -x "$dir/pg_ctl" ] && [ -x "$dir/postgres" ]; then
+            echo "$dir"
+            return 0
+        fi
+    done
+    return 1
+}
+
+if ! pg_bin=$(find_pg_bin); then
+    echo "services: PostgreSQL not found; installing Debian's postgresql package" >&2
+    sudo=""
+    if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
+    export DEBIAN_FRONTEND=noninteractive
+    $sudo apt-get update -qq
+    # The package's default cluster (port 5432), if it starts, is not used: the test makes its own.
+    $sudo apt-get install -y -qq --no-install-recommends postgresql >&2
+    pg_bin=$(find_pg_bin) || { echo "services: postgresql installed but initdb/pg_ctl not found" >&2; exit 1; }
+fi
+# As root the test runs PostgreSQL as BENCH_PG_USER (default nobody), which refuses to run as root.
+if [ "$(id -u)" = 0 ] && ! id "${BENCH_PG_USER:-nobody}" >/dev/null 2>&1; then
+    useradd --system --no-create-home "${BENCH_PG_USER:-nobody}"
+fi
+export BENCH_PG_BIN="$pg_bin"
+echo "services: PostgreSQL binaries in $pg_bin ($("$pg_bin/postgres" --version))" >&2
