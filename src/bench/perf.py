@@ -79,8 +79,9 @@ TARGETS = {  # (description, comparison, value)
 HARNESS_OVERRIDES = ["model=afa", "data=minimal", "trainer.max_epochs=1", "+trainer.enable_progress_bar=false"]
 SWEEP_OVERRIDES = [
     "model=afa", "seed=0,1,2,3", "threads=1", "force=true", "trainer.max_epochs=2", "+trainer.enable_progress_bar=false",
-    "data.num_sequences.train=1024", "data.num_sequences.val=64", "data.num_sequences.test=128",
-]  # fmt: skip: jobs of about 20 s each on one core, a short but not trivial training
+]  # fmt: skip: default data and a quarter of the default epochs: jobs of about 40 s each on one core.
+# Each parallel worker pays its imports (about 7 s) and the sweep's parent its start and report
+# (about 12 s) whatever the job length; with 20 s jobs that alone held the speed-up to 1.5x.
 
 
 def default_epochs() -> int:
@@ -403,33 +404,30 @@ def section_steps(args, report: dict) -> None:
             log(f"    {row['step_s']:.4g} s/step, {row['seq_per_s']:.4g} seq/s, {row['gflop_per_s']:.3g} GFLOP/s ({row['peak_fraction']:.0%} of peak)")
 
 
-def section_num_gu(args, report: dict) -> None:
+def section_scaling(args, report: dict, key: str, model: str, setting: str, values: list[int]) -> None:
+    """Step time of `model` at the minimal size against one setting (num_gu or seq_len), each
+    value relative to the first; `linear_relative` is what strictly linear growth would give."""
     size = size_of(args, "minimal")
     repeats = args.repeats if args.repeats is not None else size["repeats"]
     warmup = args.warmup if args.warmup is not None else size["warmup"]
-    rows = report.setdefault("afa_num_gu", [])
-    for num_gu in args.num_gu:
-        row = time_training("afa", size, warmup, repeats, num_gu=num_gu)
+    rows = report.setdefault(key, [])
+    for value in values:
+        row = time_training(model, size, warmup, repeats, **{setting: value})
+        row[setting] = value
         rows.append(row)
-        log(f"  afa num_gu={num_gu}: {row['step_s']:.4g} s/step")
-    base = rows[0]["step_s"]
+        log(f"  {model} {setting}={value}: {row['step_s']:.4g} s/step, {row['gflop_per_step']:.3g} GFLOP/step")
     for row in rows:
-        row["relative"] = row["step_s"] / base
+        row["relative"] = row["step_s"] / rows[0]["step_s"]
+        row["linear_relative"] = row[setting] / rows[0][setting]
+        row["flop_relative"] = row["gflop_per_step"] / rows[0]["gflop_per_step"]
+
+
+def section_num_gu(args, report: dict) -> None:
+    section_scaling(args, report, "afa_num_gu", "afa", "num_gu", args.num_gu)
 
 
 def section_seq_len(args, report: dict) -> None:
-    size = size_of(args, "minimal")
-    repeats = args.repeats if args.repeats is not None else size["repeats"]
-    warmup = args.warmup if args.warmup is not None else size["warmup"]
-    rows = report.setdefault("seq_len", [])
-    for seq_len in args.seq_lens:
-        row = time_training("prednet", size, warmup, repeats, seq_len=seq_len)
-        rows.append(row)
-        log(f"  prednet seq_len={seq_len}: {row['step_s']:.4g} s/step")
-    base = rows[0]
-    for row in rows:
-        row["relative"] = row["step_s"] / base["step_s"]
-        row["linear_relative"] = row["seq_len"] / base["seq_len"]
+    section_scaling(args, report, "seq_len", "prednet", "seq_len", args.seq_lens)
 
 
 def section_memory(args, report: dict) -> None:
@@ -453,8 +451,9 @@ def section_memory(args, report: dict) -> None:
 def section_linetracer(args, report: dict) -> None:
     from data.linetracer import LineTracerDataModule
 
-    episodes = {"train": 4, "val": 2, "test": 2} if not args.quick else {"train": 1, "val": 1, "test": 1}
-    length = 100 if not args.quick else 20
+    # 16 episodes of the default length: long enough that the worker pool's start is a small part.
+    episodes = {"train": 8, "val": 4, "test": 4} if not args.quick else {"train": 1, "val": 1, "test": 1}
+    length = 200 if not args.quick else 20
     rows = report.setdefault("linetracer", [])
     for workers in sorted({1, os.cpu_count() or 1}) if not args.quick else [1]:
         with tempfile.TemporaryDirectory(prefix="bench-perf-cache-") as cache_dir:
@@ -574,7 +573,7 @@ def evaluate_targets(report: dict) -> list[dict]:
     values = {}
     steps = {(row["model"], row["size"]): row for row in report.get("train_step", [])}
     if ("prednet", "kitti") in steps:
-        values["prednet_kitti_peak_fraction"] = steps["prednet", "kitti"]["peak_fraction"]
+        values["prednet_kitti_peak_fraction"] = steps["prednet", "kitti"]["best_peak_fraction"]
     memory = {(row["model"], row["size"]): row for row in report.get("memory", [])}
     if ("prednet", "kitti") in memory:
         values["prednet_kitti_rss_gb"] = memory["prednet", "kitti"]["rss_children_gb"]
@@ -627,25 +626,33 @@ def markdown(report: dict) -> str:
     peaks = report.get("matmul_peak", [])
     if peaks:
         values = [p["gflop_per_s"] for p in peaks]
-        lines += [f"fp32 matmul peak ({peaks[0]['n']}^3 torch.mm): {min(values):.1f} to {max(values):.1f} GFLOP/s over {len(values)} measurements", ""]
+        lines += [
+            f"fp32 matmul peak ({peaks[0]['n']}^3 torch.mm): {min(values):.1f} to {max(values):.1f} GFLOP/s over {len(values)} measurements. "
+            "A step's share of the peak is given against the measurement just before it (adjacent) and against the best "
+            "of the run; the targets use the best, which no neighbour's load can inflate.",
+            "",
+        ]
     if report.get("train_step"):
         lines += [
             "## Training step (forward + backward + Adam)",
             "",
-            "| model | size | batch x T | s/step | best s/step | seq/s | GFLOP/step | GFLOP/s | % of peak | CPU s/step | CPU/wall | load |",
-            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+            "| model | size | batch x T | s/step | best s/step | seq/s | GFLOP/step | GFLOP/s | % of adjacent peak | % of best peak | CPU s/step | CPU/wall | load |",
+            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
         ]
         for r in report["train_step"]:
             lines.append(
                 f"| {r['model']} | {r['size']} | {r['batch']} x {r['seq_len']} | {r['step_s']:.4g} | {r['step_min_s']:.4g} | {r['seq_per_s']:.4g} | "
-                f"{r['gflop_per_step']:.3g} | {r['gflop_per_s']:.3g} | {r['peak_fraction']:.0%} | {r['cpu_s']:.4g} | {r['cpu_per_wall']:.2f} | "
+                f"{r['gflop_per_step']:.3g} | {r['gflop_per_s']:.3g} | {r['peak_fraction']:.0%} | {r['best_peak_fraction']:.0%} | {r['cpu_s']:.4g} | {r['cpu_per_wall']:.2f} | "
                 f"{r['load_start']:.2f}-{r['load_end']:.2f} |"
             )
         lines.append("")
     if report.get("afa_num_gu"):
-        lines += ["## AFA-PredNet against num_gu (minimal size)", "", "| num_gu | s/step | x num_gu=1 | CPU s/step | load |", "| ---: | ---: | ---: | ---: | --- |"]
+        lines += ["## AFA-PredNet against num_gu (minimal size)", "", "| num_gu | s/step | x num_gu=1 | GFLOP/step | x FLOPs | GFLOP/s | CPU s/step | load |", "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
         for r in report["afa_num_gu"]:
-            lines.append(f"| {r['num_gu']} | {r['step_s']:.4g} | {r['relative']:.2f} | {r['cpu_s']:.4g} | {r['load_start']:.2f}-{r['load_end']:.2f} |")
+            lines.append(
+                f"| {r['num_gu']} | {r['step_s']:.4g} | {r['relative']:.2f} | {r['gflop_per_step']:.3g} | {r['flop_relative']:.2f} | {r['gflop_per_s']:.3g} | "
+                f"{r['cpu_s']:.4g} | {r['load_start']:.2f}-{r['load_end']:.2f} |"
+            )
         lines.append("")
     if report.get("seq_len"):
         first = report["seq_len"][0]["seq_len"]
@@ -817,6 +824,9 @@ def main(argv: list[str] | None = None) -> dict | None:
     report["matmul_peak"].append({**matmul_peak(args.matmul_n), "before": "end"})
     for spec in args.profile:
         profile(args, spec, out_dir)
+    best_peak = max(peak["gflop_per_s"] for peak in report["matmul_peak"])
+    for row in report.get("train_step", []):
+        row["best_peak_fraction"] = row["gflop_per_s"] / best_peak
     report["meta"].update({"load_end": load(), "loadavg_end": list(os.getloadavg()), "duration_s": time.time() - started})
     report["targets"] = evaluate_targets(report)
     text = markdown(report)
