@@ -11,6 +11,7 @@ import time
 import pytest
 from mlflow.tracking import MlflowClient
 
+from bench import tracking
 from conftest import QUICK, run_cli
 
 # Three short epochs, so that a kill can land after a checkpoint and before the end.
@@ -97,3 +98,19 @@ def test_two_sweeps_at_once_into_one_new_database(workdir):
     assert len(parents) == 2 and len({run.data.tags["sweep_id"] for run in parents}) == 2
     assert sorted(run.data.tags["model"] for run in jobs) == ["copylast", "prednet"]
     assert all(run.info.status == "FINISHED" for run in everything)
+
+
+def test_database_is_locked_is_retried_once_at_the_outermost_call(monkeypatch):
+    monkeypatch.setattr(tracking.time, "sleep", lambda seconds: None)
+    calls = []
+
+    def flaky():
+        calls.append(1)
+        if len(calls) < 3:
+            raise RuntimeError("(sqlite3.OperationalError) database is locked")
+        return "ok"
+
+    assert tracking.retry_locked(lambda: tracking.retry_locked(flaky)) == "ok" and len(calls) == 3
+    with pytest.raises(ValueError):  # anything else is not retried
+        tracking.retry_locked(lambda: calls.append(1) or (_ for _ in ()).throw(ValueError("no")))
+    assert len(calls) == 4
