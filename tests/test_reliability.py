@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 
+import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
@@ -98,6 +99,9 @@ def test_two_sweeps_at_once_into_one_new_database(workdir):
     assert len(parents) == 2 and len({run.data.tags["sweep_id"] for run in parents}) == 2
     assert sorted(run.data.tags["model"] for run in jobs) == ["copylast", "prednet"]
     assert all(run.info.status == "FINISHED" for run in everything)
+    for parent in parents:  # a run trained by one sweep and reused by the other counts in both reports
+        table = pd.read_csv(workdir / "reports" / parent.data.tags["sweep_id"] / "results.csv").set_index("configuration")
+        assert table.loc["copylast", "n"] == 1 and table.loc["prednet", "n"] == 1
 
 
 def test_database_is_locked_is_retried_once_at_the_outermost_call(monkeypatch):

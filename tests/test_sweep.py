@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import sweep
+from bench import report, sweep
 from bench.app import config_dir
 from conftest import QUICK, run_cli
 
@@ -59,8 +59,9 @@ def test_parallel_sweep_from_a_preset(parallel_sweep):
 
 def test_a_failing_job_does_not_stop_the_sweep(parallel_sweep):
     """num_gu=0 fails. num_gu=1 is a configuration the parallel sweep ran (run after it, in its
-    folder): its FINISHED run is reused, not retrained, and moves to this sweep."""
+    folder): its FINISHED run is reused, not retrained, and counts in both sweeps' reports."""
     workdir, _ = parallel_sweep
+    first_sweep = sweep_id_of(parallel_sweep[1].stdout)
     result = run_cli(["-m", "model.num_gu=0,1", *SWEEP_QUICK], workdir)
     assert result.returncode == 1, result.stderr[-3000:]
     assert "1 of 2 jobs failed" in result.stderr and "model.num_gu=0 is invalid" in result.stderr.splitlines()[-1]
@@ -68,11 +69,12 @@ def test_a_failing_job_does_not_stop_the_sweep(parallel_sweep):
     sweep_id = sweep_id_of(result.stdout)
     parent, children = sweep_runs(workdir, sweep_id)
     assert parent.info.status == "FAILED"
-    by_status = {run.info.status: run for run in children.values()}
-    assert sorted(by_status) == ["FAILED", "FINISHED"]
-    assert by_status["FAILED"].data.tags["error"].startswith("model.num_gu=0 is invalid")
-    assert by_status["FAILED"].data.params["model.num_gu"] == "0"  # its config is there to see what failed
-    assert by_status["FINISHED"].info.start_time < parent.info.start_time  # the reused run
+    (failed,) = children.values()
+    assert failed.info.status == "FAILED" and failed.data.tags["error"].startswith("model.num_gu=0 is invalid")
+    assert failed.data.params["model.num_gu"] == "0"  # its config is there to see what failed
+    _, first_children = sweep_runs(workdir, first_sweep)
+    (reused,) = [run for run in first_children.values() if run.data.params["model.num_gu"] == "1"]
+    assert reused.data.tags[report.REUSED_IN_TAG] == sweep_id  # still the first sweep's, and this one's too
     table = results(workdir, sweep_id)
     assert list(table.index) == ["num_gu=0", "num_gu=1", "copy-last (reference)"]
     assert table.loc["num_gu=0", "failed"] == 1 and table.loc["num_gu=1", "n"] == 1

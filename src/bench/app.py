@@ -162,6 +162,7 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
     uri = cfg.tracking.uri
     previous = latest_run(client, experiment_id, tags["config_hash"])
     if previous is not None and previous.info.status == "FINISHED" and not cfg.force:
+        sweep.reuse(client, previous)
         print(
             f"skipped: config_hash {tags['config_hash']} already has FINISHED run {previous.info.run_id} "
             f"(force=true reruns it); {ui_command(uri)}",
@@ -262,7 +263,7 @@ def print_results(scalars: dict[str, float], tags: dict[str, str], uri: str) -> 
 
 
 def sweep_job(cfg: DictConfig) -> float | None:
-    """One job of a multirun. Its run joins the sweep (also a run that train() reused or resumed),
+    """One job of a multirun. Its run joins the sweep (a run that train() reused is counted in it),
     and an error is recorded on a FAILED run instead of raised, so that the other jobs still run;
     the sweep exits non-zero at its end (bench.sweep)."""
     started_ms = int(time.time() * 1000)
@@ -279,7 +280,7 @@ def sweep_job(cfg: DictConfig) -> float | None:
         run = client.create_run(experiment_id, run_name=run_name(tags), tags=tags)  # train() failed before it opened a run
         log_config(client, run.info.run_id, cfg)
         client.set_terminated(run.info.run_id, "FAILED")
-    sweep.join(client, run.info.run_id, error)
+    sweep.join(client, run, error)
     return result
 
 

@@ -34,6 +34,7 @@ TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse", "cf/mse", 
 BASELINE = "baseline/copylast_mse"  # copy-last on the same test batches, logged by every run
 CURVES = {"test/mse_t": "t (frame)", "rollout/mse_h": "h (steps on its own predictions)"}
 BASELINE_CURVE = "baseline/copylast_mse_t"
+REUSED_IN_TAG = "reused_in_sweeps"  # on a FINISHED run: the later sweeps that reused it (bench.sweep.join)
 
 
 @dataclass
@@ -108,18 +109,26 @@ def search(client, experiment_ids: list[str], filter_string: str = "") -> pd.Dat
             return pd.DataFrame(rows)
 
 
+def sweep_runs(client, experiment_ids: list[str], sweep_id: str) -> pd.DataFrame:
+    """The runs of sweep `sweep_id`: its parent and jobs, and the FINISHED runs of earlier sweeps
+    that its jobs reused instead of retraining (tagged REUSED_IN_TAG)."""
+    own = search(client, experiment_ids, f"tags.sweep_id = '{sweep_id}'")
+    reused = search(client, experiment_ids, f"tags.{REUSED_IN_TAG} LIKE '%{sweep_id}%'")
+    return pd.concat([own, reused], ignore_index=True).drop_duplicates("run_id") if len(reused) else own
+
+
 def select_runs(client, uri: str, target: str) -> Selection:
     """Runs of sweep `target`, else of the latest sweep of preset `target`, else of experiment `target`."""
     experiments = {experiment.name: experiment.experiment_id for experiment in client.search_experiments()}
     if not experiments:
         raise LookupError(f"no experiments at {uri}")
     quoted = target.replace("'", "")  # MLflow's filter strings cannot escape a quote
-    sweep = search(client, list(experiments.values()), f"tags.sweep_id = '{quoted}'")
+    sweep = sweep_runs(client, list(experiments.values()), quoted)
     if sweep.empty:
         parents = search(client, list(experiments.values()), f"tags.preset = '{quoted}' and tags.sweep_parent = 'true'")
         if not parents.empty:
             latest = parents.sort_values("start_time").iloc[-1]["tags.sweep_id"]
-            sweep = search(client, list(experiments.values()), f"tags.sweep_id = '{latest}'")
+            sweep = sweep_runs(client, list(experiments.values()), latest)
     if not sweep.empty:
         is_parent = column(sweep, "tags.sweep_parent") == "true"
         parents = sweep[is_parent]

@@ -28,6 +28,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from mlflow.entities import RunTag
+import pandas as pd
 from omegaconf import DictConfig
 
 from bench import report
@@ -66,11 +67,29 @@ def one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {first[0] if first else ''}"[:500]
 
 
-def join(client, run_id: str, error: BaseException | None = None) -> None:
-    """Tag run `run_id` as this job's (it may be a run reused or resumed from an earlier sweep: it
-    moves to this one) and, if the job failed, with its one-line `error`."""
+def join(client, run, error: BaseException | None = None) -> None:
+    """Tag `run` as this job's (a run resumed from a sweep that left it unfinished moves here)
+    and, if the job failed, with its one-line `error`. A run the job reused (`reuse`) keeps its
+    sweep."""
+    if reused_here(run):
+        return
     tags = job_tags() | ({"error": one_line(error)} if error is not None else {})
-    retry_locked(lambda: client.log_batch(run_id, tags=[RunTag(key, value) for key, value in tags.items()]))
+    retry_locked(lambda: client.log_batch(run.info.run_id, tags=[RunTag(key, value) for key, value in tags.items()]))
+
+
+def reuse(client, run) -> None:
+    """Count FINISHED `run`, which this job skipped as done, in this sweep too: it stays in the
+    sweep that trained it, and this sweep's id joins its REUSED_IN_TAG (both reports count it)."""
+    if job_tags():
+        sweeps = [*run.data.tags.get(report.REUSED_IN_TAG, "").split(","), os.environ[SWEEP_ID]]
+        run.data.tags[report.REUSED_IN_TAG] = ",".join(filter(None, sweeps))
+        retry_locked(lambda: client.set_tag(run.info.run_id, report.REUSED_IN_TAG, run.data.tags[report.REUSED_IN_TAG]))
+
+
+def reused_here(run) -> bool:
+    """Whether this job's sweep reused `run` (see `reuse`)."""
+    sweep_id = os.environ.get(SWEEP_ID)
+    return bool(sweep_id) and sweep_id in run.data.tags.get(report.REUSED_IN_TAG, "").split(",")
 
 
 def log_failure(error: Exception) -> None:
@@ -161,15 +180,20 @@ class SweepCallback(Callback):
         uri = config.tracking.uri
         client = mlflow_client(uri)
         folder = self.write_report(uri)
-        runs = client.search_runs([self.experiment_id], f"tags.sweep_id = '{self.sweep_id}'", max_results=50000)
-        jobs = [run for run in runs if run.info.run_id != self.parent_id]
-        failed = sorted((run for run in jobs if run.info.status != "FINISHED"), key=lambda run: int(run.data.tags.get("sweep_job", 0)))
-        client.set_terminated(self.parent_id, "FINISHED" if folder and not failed else "FAILED")
-        if failed:
+        jobs = report.sweep_runs(client, [self.experiment_id], self.sweep_id)
+        jobs = jobs[jobs.run_id != self.parent_id]
+        failed = jobs[jobs.status != "FINISHED"]
+        client.set_terminated(self.parent_id, "FINISHED" if folder and not len(failed) else "FAILED")
+        if len(failed):
+            failed = failed.assign(
+                job=pd.to_numeric(report.column(failed, "tags.sweep_job")).fillna(0),
+                what=report.column(failed, "tags.overrides").where(lambda overrides: overrides != "", failed.run_name),
+                why=report.column(failed, "tags.error").where(lambda error: error != "", failed.status),
+            ).sort_values("job")
             lines = [f"sweep {self.sweep_id}: {len(failed)} of {len(jobs)} jobs failed:"]
-            lines += [f"  [{run.data.tags.get('overrides', run.info.run_name)}] {run.data.tags.get('error', run.info.status)}" for run in failed]
+            lines += [f"  [{run.what}] {run.why}" for run in failed.itertuples()]
             print("\n".join(lines), file=sys.stderr, flush=True)
-        if failed or folder is None:
+        if len(failed) or folder is None:
             raise SystemExit(1)
 
     def write_report(self, uri: str) -> Path | None:
