@@ -27,11 +27,11 @@ def test_file_store_allowed_when_asked(monkeypatch):
 
 
 def test_config_hash_ignores_where_results_go():
-    base = {"seed": 0, "model": {"num_gu": 2}, "tracking": {"uri": "sqlite:///a.db"}, "force": False}
-    moved = {**base, "tracking": {"uri": "sqlite:///b.db"}, "force": True}
-    changed = {**base, "model": {"num_gu": 4}}
+    base = {"seed": 0, "model": {"num_gu": 2}, "tracking": {"uri": "sqlite:///a.db"}, "force": False, "trainer": {"max_epochs": 8}}
+    moved = {**base, "tracking": {"uri": "sqlite:///b.db"}, "force": True, "trainer": {"max_epochs": 8, "enable_progress_bar": False}}
+    for changed in ({**base, "model": {"num_gu": 4}}, {**base, "trainer": {"max_epochs": 9}}):
+        assert config_hash(OmegaConf.create(base)) != config_hash(OmegaConf.create(changed))
     assert config_hash(OmegaConf.create(base)) == config_hash(OmegaConf.create(moved))
-    assert config_hash(OmegaConf.create(base)) != config_hash(OmegaConf.create(changed))
 
 
 def test_ui_command_is_absolute(tmp_path, monkeypatch):

@@ -43,7 +43,9 @@ def _wait_for_sqlite_locks(connection, _record) -> None:
         connection.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
 
 # Keys that never change a run's result; left out of config_hash.
-UNHASHED_KEYS = ("tracking", "force", "threads", "checkpoint_dir")
+# Settings that change where results go or how a run looks while it trains, never the results:
+# left out of config_hash, so that changing them neither retrains nor splits a configuration.
+UNHASHED_KEYS = ("tracking", "force", "threads", "checkpoint_dir", "trainer.enable_progress_bar", "trainer.enable_model_summary")
 
 
 def check_uri(uri: str) -> None:
@@ -163,7 +165,12 @@ def ensure_experiment(uri: str, name: str) -> str:
 def config_hash(cfg: DictConfig) -> str:
     container = OmegaConf.to_container(cfg, resolve=True)
     for key in UNHASHED_KEYS:
-        container.pop(key, None)
+        *parents, leaf = key.split(".")
+        node = container
+        for parent in parents:
+            node = node.get(parent) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(leaf, None)
     return hashlib.sha256(json.dumps(container, sort_keys=True).encode()).hexdigest()[:12]
 
 
