@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,8 @@ import torch
 
 from data import cache, linetracer
 from data.linetracer import LineTracerDataModule
+
+ROOT = Path(__file__).resolve().parents[1]
 
 TINY = dict(
     height=8, width=12, seq_len=6, stride=4, batch_size=2, episode_length=20,
@@ -123,6 +126,20 @@ def test_second_setup_loads_the_cache(tmp_path, monkeypatch):
         warnings.simplefilter("error", cache.CacheWarning)
         second.setup()
     assert first.data_hash == second.data_hash
+
+
+def test_parallel_setups_generate_each_entry_once(tmp_path):
+    """Two processes (two jobs of a sweep) set up the same new dataset at once: one generates
+    each split, the other waits for its lock and loads it, without a warning."""
+    script = (
+        "import logging, sys, warnings; logging.basicConfig(level=logging.INFO, stream=sys.stdout); "
+        "warnings.simplefilter('error'); from tests.test_linetracer import tiny; tiny(sys.argv[1]).setup()"
+    )
+    jobs = [subprocess.Popen([sys.executable, "-c", script, str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outputs = [job.communicate(timeout=120) for job in jobs]
+    assert all(job.returncode == 0 for job in jobs), [stderr[-2000:] for _, stderr in outputs]
+    logs = "".join(stdout for stdout, _ in outputs)
+    assert logs.count(": generated in") == 3 and logs.count(": loaded") == 3, logs
 
 
 def test_a_changed_setting_or_simulator_misses_the_cache(tmp_path, monkeypatch):

@@ -526,17 +526,18 @@ class LineTracerDataModule(SequenceDataModule):
     def generate(self, split: str, seed: int) -> dict[str, torch.Tensor]:
         settings = self.cache_settings(split, seed)
         name = f"linetracer-{split}-{cache.settings_key(settings)}"
-        tensors = cache.load(self.cache_dir, name, settings)  # whole episodes, [E, L, ...]
-        if tensors is None:
-            cache.ensure_writable(self.cache_dir)  # before spending the time to generate
-            started = time.perf_counter()
-            seeds = [(seed, index) for index in range(self.episodes[split])]
-            tensors = run_episodes(self.episode_settings(), seeds, self.workers, desc=f"linetracer {split}")
-            info = {"generation_s": round(time.perf_counter() - started, 2), "workers": self.workers}
-            cache.save(self.cache_dir, name, tensors, settings, info)
-            log.info("linetracer %s: generated in %.1f s and cached as %s/%s.pt", split, info["generation_s"], self.cache_dir, name)
-        else:
-            log.info("linetracer %s: loaded %s/%s.pt", split, self.cache_dir, name)
+        with cache.locked(self.cache_dir, name):  # parallel jobs generate an entry once
+            tensors = cache.load(self.cache_dir, name, settings)  # whole episodes, [E, L, ...]
+            if tensors is None:
+                cache.ensure_writable(self.cache_dir)  # before spending the time to generate
+                started = time.perf_counter()
+                seeds = [(seed, index) for index in range(self.episodes[split])]
+                tensors = run_episodes(self.episode_settings(), seeds, self.workers, desc=f"linetracer {split}")
+                info = {"generation_s": round(time.perf_counter() - started, 2), "workers": self.workers}
+                cache.save(self.cache_dir, name, tensors, settings, info)
+                log.info("linetracer %s: generated in %.1f s and cached as %s/%s.pt", split, info["generation_s"], self.cache_dir, name)
+            else:
+                log.info("linetracer %s: loaded %s/%s.pt", split, self.cache_dir, name)
         self.episode_data[split] = tensors
         return windows(tensors, self.seq_len, self.stride)
 
