@@ -24,7 +24,7 @@ from bench import figures, sweep
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.task import PredictionTask
-from bench.tracking import RunLogger, RetryingClient, check_uri, client as mlflow_client, config_hash, ensure_experiment, git_sha, log_config, log_results, ui_command
+from bench.tracking import RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, ui_command
 
 log = logging.getLogger("bench")
 
@@ -150,7 +150,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets)
     task = PredictionTask(model, instantiate(cfg.optim), evaluation)
 
-    client = mlflow_client(uri)
+    client = RetryingClient(uri)
     experiment_id = ensure_experiment(uri, cfg.tracking.experiment)
     tags = {**run_tags(cfg), "data_hash": datamodule.data_hash}
     checkpoints = Path(cfg.checkpoint_dir) / tags["config_hash"]
@@ -267,7 +267,7 @@ def sweep_job(cfg: DictConfig) -> float | None:
     and an error is recorded on a FAILED run instead of raised, so that the other jobs still run;
     the sweep exits non-zero at its end (bench.sweep)."""
     started_ms = int(time.time() * 1000)
-    client = mlflow_client(cfg.tracking.uri)
+    client = RetryingClient(cfg.tracking.uri)
     experiment_id = ensure_experiment(cfg.tracking.uri, cfg.tracking.experiment)
     tags = run_tags(cfg)
     try:

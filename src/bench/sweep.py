@@ -33,7 +33,7 @@ from omegaconf import DictConfig
 
 from bench import report
 from bench.errors import ConfigError
-from bench.tracking import check_uri, client as mlflow_client, ensure_experiment, git_sha, redact, retry_locked, ui_command
+from bench.tracking import RetryingClient, check_uri, ensure_experiment, git_sha, redact, ui_command
 
 log = logging.getLogger("bench")
 
@@ -74,7 +74,7 @@ def join(client, run, error: BaseException | None = None) -> None:
     if reused_here(run):
         return
     tags = job_tags() | ({"error": one_line(error)} if error is not None else {})
-    retry_locked(lambda: client.log_batch(run.info.run_id, tags=[RunTag(key, value) for key, value in tags.items()]))
+    client.log_batch(run.info.run_id, tags=[RunTag(key, value) for key, value in tags.items()])
 
 
 def reuse(client, run) -> None:
@@ -82,8 +82,7 @@ def reuse(client, run) -> None:
     sweep that trained it, and this sweep's id joins its REUSED_IN_TAG (both reports count it)."""
     if job_tags():
         sweeps = [*run.data.tags.get(report.REUSED_IN_TAG, "").split(","), os.environ[SWEEP_ID]]
-        run.data.tags[report.REUSED_IN_TAG] = ",".join(filter(None, sweeps))
-        retry_locked(lambda: client.set_tag(run.info.run_id, report.REUSED_IN_TAG, run.data.tags[report.REUSED_IN_TAG]))
+        client.set_tag(run.info.run_id, report.REUSED_IN_TAG, ",".join(filter(None, sweeps)))
 
 
 def reused_here(run) -> bool:
@@ -170,7 +169,7 @@ class SweepCallback(Callback):
                 "git_sha": git_sha(),
                 **({"preset": preset} if preset else {}),
             }
-            self.parent_id = mlflow_client(uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
+            self.parent_id = RetryingClient(uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
         os.environ[SWEEP_ID], os.environ[PARENT_RUN_ID] = self.sweep_id, self.parent_id
         print(f"sweep {self.sweep_id}: MLflow parent run {self.parent_id}; the report goes to {Path(self.reports_dir) / self.sweep_id}/", flush=True)
 
@@ -178,7 +177,7 @@ class SweepCallback(Callback):
         for name in (SWEEP_ID, PARENT_RUN_ID):
             os.environ.pop(name, None)
         uri = config.tracking.uri
-        client = mlflow_client(uri)
+        client = RetryingClient(uri)
         folder = self.write_report(uri)
         jobs = report.sweep_runs(client, [self.experiment_id], self.sweep_id)
         jobs = jobs[jobs.run_id != self.parent_id]

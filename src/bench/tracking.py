@@ -42,7 +42,6 @@ def _wait_for_sqlite_locks(connection, _record) -> None:
     if isinstance(connection, sqlite3.Connection):
         connection.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
 
-# Keys that never change a run's result; left out of config_hash.
 # Settings that change where results go or how a run looks while it trains, never the results:
 # left out of config_hash, so that changing them neither retrains nor splits a configuration.
 UNHASHED_KEYS = ("tracking", "force", "threads", "checkpoint_dir", "trainer.enable_progress_bar", "trainer.enable_model_summary")
@@ -117,10 +116,6 @@ class RetryingClient:
             return retry_locked(lambda: attribute(*args, **kwargs))
 
         return call
-
-
-def client(uri: str) -> RetryingClient:
-    return RetryingClient(uri)
 
 
 @contextlib.contextmanager
@@ -205,7 +200,7 @@ def redact(uri: str) -> str:
     return re.sub(r"//[^/@]*@", "//", uri)
 
 
-def log_config(client: MlflowClient, run_id: str, cfg: DictConfig) -> None:
+def log_config(client: RetryingClient, run_id: str, cfg: DictConfig) -> None:
     """The resolved config as an artifact and as params named like overrides (model.num_gu)."""
     container = OmegaConf.to_container(cfg, resolve=True)
     container["tracking"]["uri"] = redact(container["tracking"]["uri"])
@@ -213,14 +208,14 @@ def log_config(client: MlflowClient, run_id: str, cfg: DictConfig) -> None:
     flat = pd.json_normalize(container, sep=".").iloc[0].to_dict()
     params = [Param(key, str(value)[:6000]) for key, value in sorted(flat.items())]
     for start in range(0, len(params), 100):  # MLflow's limit per call
-        retry_locked(lambda: client.log_batch(run_id, params=params[start : start + 100]))
+        client.log_batch(run_id, params=params[start : start + 100])
 
 
-def log_results(client: MlflowClient, run_id: str, scalars: dict[str, float], curves: dict[str, list[float]]) -> None:
+def log_results(client: RetryingClient, run_id: str, scalars: dict[str, float], curves: dict[str, list[float]]) -> None:
     """All scalars and per-step curves in one log_batch; a curve point at index i has step i + 1."""
     now = int(time.time() * 1000)
     metrics = [Metric(key, value, now, 0) for key, value in scalars.items()]
     for key, values in curves.items():
         metrics += [Metric(key, value, now, step) for step, value in enumerate(values, start=1)]
     for start in range(0, len(metrics), 1000):  # MLflow's limit per call
-        retry_locked(lambda: client.log_batch(run_id, metrics=metrics[start : start + 1000]))
+        client.log_batch(run_id, metrics=metrics[start : start + 1000])

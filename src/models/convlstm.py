@@ -18,12 +18,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models.prednet import channels_last, frames_channels_last
+
 ACTION_MODES = ("none", "concat")
-
-
-def channels_last(x: Tensor) -> Tensor:
-    """`x` in NHWC memory order (a no-op if it is already): oneDNN's convolutions run faster on it."""
-    return x.contiguous(memory_format=torch.channels_last)
 
 
 class ConvLSTMCell(nn.Module):
@@ -102,7 +99,7 @@ class ConvLSTMPredictor(nn.Module):
         for layer, cell in enumerate(self.cells):
             zeros = channels_last(frames.new_zeros(batch, cell.hidden, height // 2**layer, width // 2**layer))
             states.append((zeros, zeros))
-        frames = frames.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)  # each x_t channels-last
+        frames = frames_channels_last(frames)
         previous, action = torch.zeros_like(frames[:, 0]), actions.new_zeros(batch, actions.shape[-1])
         predictions = []
         for t in range(steps):

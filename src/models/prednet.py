@@ -42,6 +42,11 @@ def channels_last(x: Tensor) -> Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 
 
+def frames_channels_last(frames: Tensor) -> Tensor:
+    """Frames [B, T, C, H, W] laid out so that every x_t = frames[:, t] is channels-last."""
+    return frames.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)
+
+
 def satlu(x: Tensor, pixel_max: float) -> Tensor:
     """Â_0 = min(ReLU(x), pixel_max), with the gradient passed straight through the clip.
 
@@ -177,7 +182,7 @@ class PredNet(nn.Module):
 
         E_new, layer_errors = [None] * self.num_layers, []
         for layer in range(self.num_layers):  # discriminative pass, bottom-up
-            A_hat_input = self.ahat_convs[layer](channels_last(R_new[layer]))
+            A_hat_input = self.ahat_convs[layer](R_new[layer])
             if layer == 0:
                 prediction = A_hat = satlu(A_hat_input, self.pixel_max)
                 A = prediction if frame is None else frame
@@ -186,7 +191,7 @@ class PredNet(nn.Module):
             E_new[layer] = channels_last(F.relu(torch.cat([A - A_hat, A_hat - A], dim=1)))  # [ReLU(A - Â); ReLU(Â - A)]
             layer_errors.append(E_new[layer].pow(self.error_power).mean(dim=(1, 2, 3)))
             if layer < self.num_layers - 1:
-                A = F.max_pool2d(F.relu(self.a_convs[layer](channels_last(E_new[layer]))), 2)
+                A = F.max_pool2d(F.relu(self.a_convs[layer](E_new[layer])), 2)
         return prediction, {"R": R_new, "c": c_new, "E": E_new, "units": units_out}, layer_errors
 
     def run(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None, keep_states: bool = True) -> tuple[Tensor, Tensor, list]:
@@ -199,7 +204,7 @@ class PredNet(nn.Module):
         """
         batch, steps, _, height, width = frames.shape
         state = self.initial_state(batch, height, width, frames)
-        frames = frames.permute(0, 1, 3, 4, 2).contiguous().permute(0, 1, 4, 2, 3)  # each x_t channels-last
+        frames = frames_channels_last(frames)
         no_action = actions.new_zeros(batch, actions.shape[-1])
         predictions, errors, states = [], [], []
         for t in range(steps):
