@@ -5,6 +5,7 @@ defaults:
   - model: afa
   - trainer: default
   - optim: adam
+  - train: default
   - eval: default
   - tracking: local
   - _self_

@@ -4,5 +4,8 @@ channels: 1
 hidden_sizes: [28, 28]   # 100k parameters, comparable with prednet (95.8k) and afa (97.5k)
 kernel_size: 3
 action: none      # none (action-blind) | concat (tiled action on every layer's input)
+readout: clip     # clip (linear, clipped to [0, 1], straight-through gradient) | sigmoid
+forget_bias: 1.0  # initial forget-gate bias (Jozefowicz et al. 2015); 0 is PyTorch's
+pixel_max: 1.0
 height: ${data.height}
 width: ${data.width}

@@ -6,5 +6,6 @@ layer_loss_weights: [1.0, 0.0]   # L_0; [1.0, 0.1] is L_all
 error_power: 2                   # loss = mean of E^p; 1 is Lotter et al., 2 learns sparse frames much faster
 kernel_size: 3
 pixel_max: 1.0
+closed_loop: ${eval.closed_loop}   # lotter | zero_error, see conf/eval/default.yaml
 height: ${data.height}
 width: ${data.width}

@@ -17,6 +17,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
+from mlflow.entities import Param
 from omegaconf import DictConfig
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -57,6 +58,14 @@ def check_settings(cfg: DictConfig, datamodule, model) -> None:
             f"eval.horizon={cfg.eval.horizon} needs 1 <= horizon and data.seq_len >= eval.context + eval.horizon "
             f"({cfg.eval.context} + {cfg.eval.horizon} > {seq_len}): lower eval.horizon or raise data.seq_len"
         )
+    extrap_start, from_epoch = cfg.train.extrap_start, cfg.train.extrap_from_epoch
+    if extrap_start is not None and not 1 <= extrap_start < seq_len:
+        raise ConfigError(
+            f"train.extrap_start={extrap_start} must be at least 1 and below data.seq_len={seq_len}: "
+            f"use the number of true frames before the closed loop, e.g. train.extrap_start={cfg.eval.context}, or null"
+        )
+    if not isinstance(from_epoch, int) or from_epoch < 0:
+        raise ConfigError(f"train.extrap_from_epoch={from_epoch} is invalid: use 0 or more one-step epochs before closed-loop training")
     if not cfg.optim.lr > 0:
         raise ConfigError(f"optim.lr={cfg.optim.lr} is invalid: use a positive learning rate such as 0.001")
     channels = getattr(model, "channels", None)  # models without inputs of their own (copy-last) have none
@@ -148,7 +157,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     datamodule, model = prepare(cfg)
     evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets)
-    task = PredictionTask(model, instantiate(cfg.optim), evaluation)
+    task = PredictionTask(model, instantiate(cfg.optim), evaluation, cfg.train.extrap_start, cfg.train.extrap_from_epoch)
 
     client = RetryingClient(uri)
     experiment_id = ensure_experiment(uri, cfg.tracking.experiment)
@@ -205,6 +214,7 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     logger = RunLogger(tracking_uri=cfg.tracking.uri, run_id=run_id)
     if resume is None:
         log_config(client, run_id, cfg)
+        log_deviations(client, run_id, task.model)
     throughput = TrainThroughput()
     # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
     checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
@@ -216,7 +226,9 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
         trainer.fit(task, datamodule=datamodule, ckpt_path=resume)
     train_seconds = time.perf_counter() - started
     task.eval()
-    trainer.test(task, datamodule=datamodule, verbose=False)
+    # The checkpoint with the lowest val/loss, as a user of ModelCheckpoint expects, not the last weights.
+    trainer.test(task, datamodule=datamodule, verbose=False, ckpt_path="best" if trainable else None)
+    client.set_tag(run_id, "evaluated_checkpoint", evaluated_checkpoint(checkpoint) if trainable else "none (nothing to train)")
     scalars, curves = task.results
     scalars.update(
         {
@@ -229,6 +241,19 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     log_results(client, run_id, scalars, curves)
     log_artifacts(client, run_id, task.model, datamodule, curves)
     return scalars
+
+
+def evaluated_checkpoint(checkpoint: ModelCheckpoint) -> str:
+    """Which weights the test split saw, in words: 'best.ckpt (step 448, val/loss 0.0012)'."""
+    step = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=False)["global_step"]
+    return f"{Path(checkpoint.best_model_path).name} (step {step}, {checkpoint.monitor} {float(checkpoint.best_model_score):.6g})"
+
+
+def log_deviations(client: RetryingClient, run_id: str, model) -> None:
+    """The model's departures from its paper (its `deviations()`), one param each: deviation.1, ..."""
+    notes = model.deviations() if hasattr(model, "deviations") else []
+    if notes:
+        client.log_batch(run_id, params=[Param(f"deviation.{i}", note[:6000]) for i, note in enumerate(notes, start=1)])
 
 
 def log_artifacts(client: RetryingClient, run_id: str, model, datamodule, curves: dict[str, list[float]]) -> None:
@@ -252,7 +277,7 @@ def log_artifacts(client: RetryingClient, run_id: str, model, datamodule, curves
 
 def print_results(scalars: dict[str, float], tags: dict[str, str], uri: str) -> None:
     names = [
-        "test/mse", "baseline/copylast_mse", "test/mae", "test/psnr", "test/ssim", "rollout/mse",
+        "test/mse", "baseline/copylast_mse", "test/mae", "test/psnr", "test/ssim", "rollout/mse", "rollout/mse_closed",
         "cf/mse", "cf/sensitivity", "test/mse_wrap", "params", "perf/train_seq_per_s", "train_time_s",
     ]  # fmt: skip
     width = max(map(len, names))

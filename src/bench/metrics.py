@@ -14,6 +14,8 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.image import StructuralSimilarityIndexMeasure
 
+from models.prednet import CLOSED_LOOP_MODES
+
 SSIM_WINDOW = {"gaussian_kernel": True, "kernel_size": 11, "sigma": 1.5, "data_range": 1.0}
 
 
@@ -53,7 +55,11 @@ class Evaluation(torch.nn.Module):
 
     One-step:        x̂_t from the true x_0..x_{t-1}, t = 1..T-1, against copy-last on the same frames.
     Closed loop:     x_0..x_{context-1} true, then own predictions; rollout/mse_h, h = 1..horizon,
-                     scores x̂_{context+h-1}.
+                     scores x̂_{context+h-1}. h = 1 is still a one-step prediction from true frames;
+                     rollout/mse_closed averages h >= 2 only, the steps made on own predictions.
+                     Models with several closed loops (the PredNet family's `closed_loop`: lotter,
+                     zero_error) are also scored in each, as rollout_<mode>/mse_h; rollout/ is the
+                     model's own setting (eval.closed_loop).
     Counterfactual:  a_{T-2} replaced by the world's other action; x̂_{T-1} against the true frame
                      that action produces (cf/mse) and against the factual prediction
                      (cf/sensitivity, mean absolute change).
@@ -65,6 +71,7 @@ class Evaluation(torch.nn.Module):
         self.one_step = StepErrors(seq_len - 1)
         self.copylast = StepErrors(seq_len - 1)
         self.rollout = StepErrors(horizon)
+        self.modes = torch.nn.ModuleDict({mode: StepErrors(horizon) for mode in CLOSED_LOOP_MODES})
         self.cf = StepErrors(1)
         self.cf_change = StepErrors(1)
         self.ssim = StructuralSimilarityIndexMeasure(**SSIM_WINDOW)
@@ -82,6 +89,10 @@ class Evaluation(torch.nn.Module):
         end = self.context + self.horizon
         closed = model(frames[:, :end], actions[:, :end], extrap_start=self.context)
         self.rollout.update(closed[:, self.context : end], frames[:, self.context : end])
+        if isinstance(getattr(model, "closed_loop", None), str):
+            for mode, metric in self.modes.items():
+                closed = model(frames[:, :end], actions[:, :end], extrap_start=self.context, closed_loop=mode)
+                metric.update(closed[:, self.context : end], frames[:, self.context : end])
         if "cf_actions" in batch:
             cf_actions = actions.clone()
             cf_actions[:, -2] = batch["cf_actions"]
@@ -100,6 +111,10 @@ class Evaluation(torch.nn.Module):
             "baseline/copylast_mse": copylast["mse"],
             "rollout/mse": rollout["mse"],
         }
+        rollouts = {"rollout": rollout} | {f"rollout_{mode}": m.compute() for mode, m in self.modes.items() if m.count.sum() > 0}
+        for name, result in rollouts.items():
+            if self.horizon > 1:
+                scalars[f"{name}/mse_closed"] = result["mse_t"][1:].mean()
         for name, metric in self.subsets.items():
             if metric.count.sum() > 0:  # a subset the test split never visits has no score
                 scalars[f"test/mse_{name}"] = metric.compute()["mse"]
@@ -109,6 +124,5 @@ class Evaluation(torch.nn.Module):
         curves = {
             "test/mse_t": one_step["mse_t"],
             "baseline/copylast_mse_t": copylast["mse_t"],
-            "rollout/mse_h": rollout["mse_t"],
-        }
+        } | {f"{name}/mse_h": result["mse_t"] for name, result in rollouts.items()}
         return {k: float(v) for k, v in scalars.items()}, {k: v.tolist() for k, v in curves.items()}

@@ -53,3 +53,9 @@ class AFAPredNet(PredNet):
 
     def unit_weights(self, layer: int, action: Tensor) -> Tensor:
         return GATES[self.gate](self.mlps[layer](action))
+
+    def deviations(self) -> list[str]:
+        """PredNet's, and where this model departs from Zhong et al. 2018 (Eq. 1-5)."""
+        return super().deviations() + [
+            "the top-down input is nearest-neighbour upsampling of R_{l+1} (PredNet's), where the paper has a learned DevConv",
+        ]

@@ -31,6 +31,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 
+CLOSED_LOOP_MODES = ("lotter", "zero_error")  # see PredNet.run
+
+
 def hard_sigmoid(x: Tensor) -> Tensor:
     """Keras' hard sigmoid, as in the reference PredNet: clip(0.2 x + 0.5, 0, 1)."""
     return (0.2 * x + 0.5).clamp(0.0, 1.0)
@@ -75,17 +78,21 @@ class PredNet(nn.Module):
         kernel_size: int = 3,
         pixel_max: float = 1.0,
         action_dim: int = 0,
+        closed_loop: str = "lotter",
         height: int | None = None,
         width: int | None = None,
     ):
         super().__init__()
         stack_sizes, r_stack_sizes = list(stack_sizes), list(r_stack_sizes)
+        if closed_loop not in CLOSED_LOOP_MODES:
+            raise ValueError(f"closed_loop={closed_loop!r} is unknown: use one of {', '.join(CLOSED_LOOP_MODES)}")
+        self.closed_loop = closed_loop
         if len(stack_sizes) != len(r_stack_sizes):
             raise ValueError(
                 f"stack_sizes={stack_sizes} and r_stack_sizes={r_stack_sizes} differ in length: give one entry per layer in each"
             )
-        if min(stack_sizes + r_stack_sizes) < 1:
-            raise ValueError(f"stack_sizes={stack_sizes}, r_stack_sizes={r_stack_sizes}: every channel count must be at least 1")
+        if not all(isinstance(n, int) and n >= 1 for n in stack_sizes + r_stack_sizes):
+            raise ValueError(f"stack_sizes={stack_sizes}, r_stack_sizes={r_stack_sizes}: every channel count must be an integer of at least 1")
         self.num_layers = len(stack_sizes)
         weights = layer_loss_weights if layer_loss_weights is not None else [1.0] + [0.0] * (self.num_layers - 1)
         if error_power not in (1, 2):
@@ -116,11 +123,20 @@ class PredNet(nn.Module):
             self.ahat_convs.append(nn.Conv2d(r_stack_sizes[layer], stack_sizes[layer], kernel_size, padding=pad))
             if layer < self.num_layers - 1:
                 self.a_convs.append(nn.Conv2d(2 * stack_sizes[layer], stack_sizes[layer + 1], kernel_size, padding=pad))
-        for conv in (*self.cells, *self.ahat_convs, *self.a_convs):
-            # The reference code's (Keras) initialisation. With PyTorch's default (biases of either
-            # sign) a sparse frame such as the minimal world's puts every pixel of Â_0 below zero
-            # from the first step: its ReLU is dead and the model predicts a blank frame forever.
+        # The reference code's (Keras) initialisation: Xavier-uniform weights, zero biases. With
+        # PyTorch's default (biases of either sign) a sparse frame such as the minimal world's puts
+        # every pixel of Â_0 below zero from the first step: its ReLU is dead and the model predicts
+        # a blank frame forever. The reference has one convolution per gate; here one convolution
+        # computes every gate of every unit, so each [R, in, k, k] block of it is initialised as its
+        # own convolution would be. Xavier over the fused fan-out would shrink the weights as units
+        # are added (by 0.71 for one unit, 0.30 for eight), and the GU ablation would vary the init
+        # scale with the unit count.
+        for cell, r in zip(self.cells, r_stack_sizes):
+            for block in cell.weight.detach().view(4 * self.num_units, r, *cell.weight.shape[1:]):
+                nn.init.xavier_uniform_(block)
+        for conv in (*self.ahat_convs, *self.a_convs):
             nn.init.xavier_uniform_(conv.weight)
+        for conv in (*self.cells, *self.ahat_convs, *self.a_convs):
             nn.init.zeros_(conv.bias)
         self.to(memory_format=torch.channels_last)  # the weights too, or every convolution converts them
 
@@ -194,33 +210,63 @@ class PredNet(nn.Module):
                 A = F.max_pool2d(F.relu(self.a_convs[layer](E_new[layer])), 2)
         return prediction, {"R": R_new, "c": c_new, "E": E_new, "units": units_out}, layer_errors
 
-    def run(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None, keep_states: bool = True) -> tuple[Tensor, Tensor, list]:
+    def run(
+        self, frames: Tensor, actions: Tensor, extrap_start: int | None = None, keep_states: bool = True, closed_loop: str | None = None
+    ) -> tuple[Tensor, Tensor, list]:
         """Predictions [B,T,C,H,W], errors [B,T,layers], and each step's state.
 
-        From step `extrap_start` on, the model's own prediction x̂_t replaces x_t as input
-        (Lotter et al.'s extrapolation mode), so x̂_t for t > extrap_start never sees
-        x_{extrap_start} or later. Actions stay the true ones. With `keep_states=False` the list
-        of states is empty (the training loss and `forward` need none).
+        From step `extrap_start` on, the model is fed its own predictions in place of the frames,
+        so x̂_t for t > extrap_start never sees x_{extrap_start} or later; actions stay the true
+        ones. How (`closed_loop`, default `self.closed_loop`), at each step t >= extrap_start:
+        - `lotter`: the previous prediction x̂_{t-1} is treated as the actual x_t, as in
+          coxlab/prednet's extrapolation mode; E^t = |x̂_{t-1} - x̂_t| is not zero.
+        - `zero_error`: x̂_t itself is treated as x_t, so the layer-0 error is exactly zero and
+          the higher layers see only their own predictions' errors.
+        With `keep_states=False` the list of states is empty (the training loss and `forward` need none).
         """
+        mode = closed_loop or self.closed_loop
+        if mode not in CLOSED_LOOP_MODES:
+            raise ValueError(f"closed_loop={mode!r} is unknown: use one of {', '.join(CLOSED_LOOP_MODES)}")
         batch, steps, _, height, width = frames.shape
         state = self.initial_state(batch, height, width, frames)
         frames = frames_channels_last(frames)
         no_action = actions.new_zeros(batch, actions.shape[-1])
         predictions, errors, states = [], [], []
         for t in range(steps):
-            closed_loop = extrap_start is not None and t >= extrap_start
             prev_action = actions[:, t - 1] if t > 0 else no_action
-            prediction, state, layer_errors = self.step(None if closed_loop else frames[:, t], prev_action, state)
+            if extrap_start is None or t < extrap_start:
+                frame = frames[:, t]
+            elif mode == "lotter":  # coxlab starts x̂_{-1} at zero, as here at t = 0
+                frame = predictions[-1] if t > 0 else torch.zeros_like(frames[:, 0])
+            else:
+                frame = None  # step() uses x̂_t
+            prediction, state, layer_errors = self.step(frame, prev_action, state)
             predictions.append(prediction)
             errors.append(torch.stack(layer_errors, dim=1))
             if keep_states:
                 states.append(state)
         return torch.stack(predictions, dim=1).contiguous(), torch.stack(errors, dim=1), states
 
-    def forward(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None) -> Tensor:
-        return self.run(frames, actions, extrap_start, keep_states=False)[0]
+    def forward(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None, closed_loop: str | None = None) -> Tensor:
+        return self.run(frames, actions, extrap_start, keep_states=False, closed_loop=closed_loop)[0]
 
-    def loss(self, frames: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
-        """PredNet's training loss (weighted error units, t >= 1) and the predictions."""
-        predictions, errors, _ = self.run(frames, actions, keep_states=False)
+    def loss(self, frames: Tensor, actions: Tensor, extrap_start: int | None = None) -> tuple[Tensor, Tensor]:
+        """PredNet's training loss (weighted error units, t >= 1) and the predictions.
+
+        With `extrap_start` (closed-loop fine-tuning, as Lotter et al. fine-tuned for extrapolation)
+        the error units past it are not errors against the true frames, so the loss is the pixel
+        error of the predictions instead, 0.5 mean |x̂_t - x_t|^p over t >= 1: the scale of layer 0's
+        error units, as in coxlab/prednet's `kitti_extrap_finetune.py` (there with p = 1).
+        """
+        predictions, errors, _ = self.run(frames, actions, extrap_start, keep_states=False)
+        if extrap_start is not None:
+            return 0.5 * (predictions[:, 1:] - frames[:, 1:]).abs().pow(self.error_power).mean(), predictions
         return (errors[:, 1:] * self.layer_loss_weights).sum(dim=-1).mean(), predictions
+
+    def deviations(self) -> list[str]:
+        """Where this model departs from Lotter et al. 2016 / coxlab/prednet (logged with every run)."""
+        found = []
+        if self.error_power != 1:
+            found.append(f"error_power={self.error_power}: the loss is the mean of E^{self.error_power}; Lotter et al. use the mean of E")
+        found.append("layer 0's clip at pixel_max passes its gradient straight through (reference: ReLU then min, no gradient below 0)")
+        return found
