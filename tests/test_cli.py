@@ -37,6 +37,13 @@ def test_afa_run_logs_everything(workdir):
     assert sorted(point.step for point in curve) == list(range(1, 10))
     assert len(client.get_metric_history(run.info.run_id, "rollout/mse_h")) == 8
     assert run.data.params["model.num_gu"] == "2"
+    assert tags["evaluated_checkpoint"].startswith("best.ckpt (step ")  # the checkpoint with the lowest val/loss
+    for name in ("rollout_lotter/mse_h", "rollout_zero_error/mse_h"):  # both closed loops, named
+        assert len(client.get_metric_history(run.info.run_id, name)) == 8
+    assert metrics["rollout/mse_closed"] == pytest.approx(metrics["rollout_lotter/mse_closed"])  # eval.closed_loop=lotter
+    assert run.data.params["eval.closed_loop"] == "lotter"
+    deviations = [value for key, value in run.data.params.items() if key.startswith("deviation.")]
+    assert any("error_power=2" in d for d in deviations) and any("DevConv" in d for d in deviations)
     artifacts = {a.path for folder in ("", "curves", "frames") for a in client.list_artifacts(run.info.run_id, folder)}
     assert {"config.yaml", "curves/mse_t.csv", "curves/error_curves.png", "frames/predictions.png", "frames/units.png"} <= artifacts
 
@@ -61,6 +68,10 @@ BAD_INPUTS = [
     (["data.batch_size=0"], "data.batch_size=0 is invalid: use 1 or more"),
     (["data.seq_len=1"], "data.seq_len=1 is too short"),
     (["eval.context=10"], "eval.context=10 must be at least 1 and below data.seq_len=10: lower eval.context"),
+    (["eval.closed_loop=backwards"], "eval.closed_loop='backwards' is unknown: use one of lotter, zero_error"),
+    (["train.extrap_start=10"], "train.extrap_start=10 must be at least 1 and below data.seq_len=10: use the number of true frames"),
+    (["train.extrap_start=2", "train.extrap_from_epoch=-1"], "train.extrap_from_epoch=-1 is invalid: use 0 or more"),
+    (["model=convlstm", "model.readout=tanh"], "model.readout='tanh' is unknown: use one of clip, sigmoid"),
     (["data.height=9"], "model.height=9 does not divide by 2^(layers-1) = 2"),
     (["model.stack_sizes=[1,16,32]"], "model.stack_sizes=[1, 16, 32] and r_stack_sizes=[16, 16] differ in length"),
     (["model.stack_sizes=[3,16]"], "model.stack_sizes[0]=3 must equal the data's channel count (1): set model.stack_sizes[0]=1"),

@@ -10,6 +10,7 @@ from models.concat_prednet import ConcatPredNet
 from models.convlstm import ConvLSTMPredictor
 from models.copylast import CopyLast
 from models.prednet import PredNet
+from bench.task import PredictionTask
 
 B, T, C, H, W, A = 3, 6, 1, 8, 12, 2
 
@@ -71,16 +72,75 @@ def test_action_conditioned_models_use_the_previous_action(name):
     assert (changed[:, 3] - reference[:, 3]).abs().max() > 0
 
 
-@pytest.mark.parametrize("name", ["prednet", "afa", "concat", "convlstm", "copylast"])
-def test_closed_loop_ignores_frames_after_the_context(name):
+@pytest.mark.parametrize(
+    "name, mode", [("prednet", "lotter"), ("prednet", "zero_error"), ("afa", "lotter"), ("afa", "zero_error"), ("concat", "lotter"),
+                   ("convlstm", None), ("copylast", None)],
+)  # fmt: skip
+def test_closed_loop_ignores_frames_after_the_context(name, mode):
     torch.manual_seed(0)
-    model = make(name)
+    model = make(name, **({"closed_loop": mode} if mode else {}))
     frames, actions = inputs()
     context = 2
     reference = model(frames, actions, extrap_start=context)
     changed = frames.clone()
     changed[:, context:] = torch.rand_like(frames[:, context:])
     torch.testing.assert_close(model(changed, actions, extrap_start=context), reference, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("mode, fed", [("lotter", -1), ("zero_error", 0)])
+def test_closed_loop_modes_feed_the_prediction_they_name(mode, fed):
+    """lotter (coxlab/prednet): x̂_{t-1} is treated as the actual x_t; zero_error: x̂_t is. Feeding
+    those frames in open loop must give the same predictions, and only zero_error zeroes E_0."""
+    torch.manual_seed(0)
+    model = make("afa")
+    frames, actions = inputs()
+    context = 2
+    closed, errors, _ = model.run(frames, actions, extrap_start=context, closed_loop=mode)
+    fed_frames = frames.clone()
+    for t in range(context, T):
+        fed_frames[:, t] = closed[:, t + fed].detach()
+    open_loop, _, _ = model.run(fed_frames, actions)
+    torch.testing.assert_close(open_loop, closed, rtol=0, atol=1e-6)
+    layer0 = errors[:, context:, 0]
+    assert (layer0 == 0).all() if mode == "zero_error" else (layer0 > 0).all()
+    assert model.closed_loop == "lotter"  # the default, as coxlab/prednet
+
+
+def test_closed_loop_training_objective():
+    """train.extrap_start: from extrap_from_epoch on, training predicts with own predictions fed back,
+    scored against the true frames; before it, the one-step objective."""
+    torch.manual_seed(0)
+    frames, actions = inputs()
+    batch = {"frames": frames, "actions": actions}
+    for name in ("afa", "convlstm"):
+        model = make(name)
+        one_step = PredictionTask(model, None, None).objective(batch)[0]
+        closed = PredictionTask(model, None, None, extrap_start=2, extrap_from_epoch=0).training_step(batch, 0)  # epoch 0
+        later = PredictionTask(model, None, None, extrap_start=2, extrap_from_epoch=1).training_step(batch, 0)
+        predictions = model(frames, actions, extrap_start=2)
+        pixel = (predictions[:, 1:] - frames[:, 1:]).pow(2).mean()
+        torch.testing.assert_close(closed, 0.5 * pixel if name == "afa" else pixel)  # PredNet's loss keeps E_0's scale
+        torch.testing.assert_close(later, one_step)
+        assert not torch.allclose(closed, one_step)
+
+
+def test_gate_blocks_are_initialised_alike_for_any_unit_count():
+    """Each gate-and-unit block of the fused ConvLSTM convolution is initialised as its own Keras
+    convolution: Xavier-uniform over (in + R) x k x k, whatever the number of units."""
+    spreads = {}
+    for units in (1, 8):
+        torch.manual_seed(0)
+        model = AFAPredNet(num_gu=units, action_dim=A, stack_sizes=[1, 16], r_stack_sizes=[16, 16], height=H, width=W)
+        for layer, cell in enumerate(model.cells):
+            out_channels, in_channels, k, _ = cell.weight.shape
+            r = model.r_stack_sizes[layer]
+            bound = (6 / ((in_channels + r) * k * k)) ** 0.5
+            blocks = cell.weight.detach().reshape(out_channels // r, -1)
+            assert blocks.shape[0] == 4 * units
+            assert (blocks.abs().amax(dim=1) <= bound).all() and (blocks.abs().amax(dim=1) > 0.95 * bound).all()
+            spreads[units, layer] = blocks.std(dim=1) / bound
+    for layer in range(2):
+        torch.testing.assert_close(spreads[8, layer].mean(), spreads[1, layer].mean(), rtol=0.03, atol=0)
 
 
 def test_afa_with_one_unit_weighted_one_is_prednet():

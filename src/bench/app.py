@@ -23,6 +23,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from bench import figures, sweep
 from bench.errors import ConfigError
+from models.prednet import CLOSED_LOOP_MODES
 from bench.metrics import Evaluation
 from bench.task import PredictionTask
 from bench.tracking import RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, ui_command
@@ -123,6 +124,8 @@ def prepare(cfg: DictConfig):
     the settings that involve several (check_settings); only then the data is generated (or read
     from its cache), and MLflow is not touched at all."""
     check_uri(cfg.tracking.uri)
+    if cfg.eval.closed_loop not in CLOSED_LOOP_MODES:  # before the model, which would name its copy model.closed_loop
+        raise ConfigError(f"eval.closed_loop={cfg.eval.closed_loop!r} is unknown: use one of {', '.join(CLOSED_LOOP_MODES)}")
     datamodule = build("data", cfg.data)
     model = build("model", cfg.model, action_dim=datamodule.action_dim)
     check_settings(cfg, datamodule, model)

@@ -15,8 +15,6 @@ Module-level imports stay light (no torch, no mlflow) so that importing this is 
 from __future__ import annotations
 
 import argparse
-import base64
-import html
 import math
 import os
 import re
@@ -29,11 +27,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bench.render import to_html, to_markdown
+
 HEADLINE = "test/mse"
-TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
+TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
 BASELINE = "baseline/copylast_mse"  # copy-last on the same test batches, logged by every run
 CURVES = {"test/mse_t": "t (frame)", "rollout/mse_h": "h (steps on its own predictions)"}
 BASELINE_CURVE = "baseline/copylast_mse_t"
+# The PredNet family is scored in each closed loop (bench.metrics.Evaluation); other models have one, rollout/mse_h.
+MODE_CURVES = {"lotter": "rollout_lotter/mse_h", "zero_error": "rollout_zero_error/mse_h"}
 REUSED_IN_TAG = "reused_in_sweeps"  # on a FINISHED run: the later sweeps that reused it (bench.sweep.join)
 
 
@@ -151,11 +153,15 @@ def select_runs(client, uri: str, target: str) -> Selection:
 
 def settings_of(runs: pd.DataFrame) -> pd.DataFrame:
     """What a run was asked to do: the `model` and `data` choices and every param, without the seed,
-    params that copy it (data.seed) and keys that never change a result (tracking.*, threads, ...)."""
+    params that copy it (data.seed), keys that never change a result (tracking.*, threads, ...) and
+    the model's logged deviations (reported on their own)."""
     from bench.tracking import UNHASHED_KEYS  # lazily: bench.tracking imports lightning
 
     params = runs.filter(like="params.", axis=1).rename(columns=lambda column: column.removeprefix("params.")).fillna("")
-    keep = [key for key in params if key.split(".")[0] not in UNHASHED_KEYS and not (params[key] == params["seed"]).all()]
+    keep = [
+        key for key in params
+        if key.split(".")[0] not in (*UNHASHED_KEYS, "deviation") and not (params[key] == params["seed"]).all()
+    ]  # fmt: skip
     settings = params[keep].copy()
     settings.insert(0, "data", column(runs, "tags.data"))
     settings.insert(0, "model", column(runs, "tags.model"))
@@ -263,6 +269,8 @@ def build(client, selection: Selection, folder: Path) -> tuple[list, pd.DataFram
         plot_headline(finished, order, keys, folder / "headline.png")
         blocks += [("h2", "Per-step error"), ("image", "curves.png", "per-step error curves"), ("p", CURVES_NOTE)]
         blocks += [("h2", f"{HEADLINE} against {' and '.join(keys) or 'configuration'}"), ("image", "headline.png", HEADLINE), ("p", HEADLINE_NOTE)]
+        blocks += [("h2", "Closed loop, step by step (rollout mse_h)"), ("p", CLOSED_LOOP_NOTE), ("table", closed_loop_table(histories, finished, order))]
+    blocks += [("h2", "Deviations from the papers"), ("p", DEVIATIONS_NOTE), deviations(runs)]
     blocks += [("h2", "Failed runs"), failures(failed, settings, keys)]
     return blocks, table
 
@@ -275,23 +283,47 @@ RESULTS_NOTE = (
 COMPARISON_NOTE = "p-values are not corrected for multiple comparisons; with few seeds the test has little power."
 CURVES_NOTE = (
     "Mean over seeds with its 95% confidence band. Left: one-step error `test/mse_t` at each frame t "
-    "(copy-last dashed). Right: closed-loop error `rollout/mse_h`, h steps after the model starts feeding on its own predictions."
+    "(copy-last dashed). Right: closed-loop error `rollout/mse_h` at the h-th step after the context (h = 1 is one step ahead from true frames)."
 )
 HEADLINE_NOTE = "Grey dots: single seeds. Bars: mean and 95% confidence interval. Dashed: copy-last."
+CLOSED_LOOP_NOTE = (
+    "After `eval.context` true frames each model predicts on its own output; h = 1 is still a one-step prediction from "
+    "true frames, h ≥ 2 are closed loop (`rollout/mse_closed` in the results table is their mean). The PredNet family "
+    "(prednet, afa, concat) is scored in both ways of feeding its predictions back: `lotter` (coxlab/prednet: x̂_{t−1} "
+    "is treated as the actual x_t) and `zero_error` (x̂_t is, so the layer-0 error is zero); its `rollout/` metrics are "
+    "the one its `eval.closed_loop` names. ConvLSTM has one closed loop (x̂_{t−1} stands in for its input x_{t−1}), "
+    "copy-last repeats the last true frame. Mean ± 95% CI half-width over seeds."
+)
+DEVIATIONS_NOTE = "Where each model departs from its paper, as logged with every run (params `deviation.N`)."
 
 
 def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, failed: pd.DataFrame) -> list[str]:
-    from bench.tracking import redact, ui_command  # lazily: bench.tracking imports lightning
+    from bench.tracking import redact  # lazily: bench.tracking imports lightning
 
     lines = [f"Command: `{selection.command}`"] if selection.command else []
-    where = f"MLflow: `{ui_command(redact(selection.uri))}`"  # a report gets committed: no credentials
+    where = f"MLflow: `mlflow ui --backend-store-uri {portable(redact(selection.uri))}`"  # a report gets committed: no credentials
     lines.append(where + (f", parent run `{selection.parent_id}`" if selection.parent_id else ""))
     lines.append(f"Runs: {len(runs)} ({len(finished)} finished, {len(failed)} failed or unfinished)")
     shas = sorted(set(column(runs, "tags.git_sha")) - {""})
     if shas:
         lines.append(f"Code: `{'`, `'.join(shas)}`" + (" (**runs come from different code versions**)" if len(shas) > 1 else ""))
+    checkpoints = column(finished, "tags.evaluated_checkpoint")
+    best = int(checkpoints.str.startswith("best.ckpt").sum())
+    lines.append(f"Evaluated: the checkpoint with the lowest val/loss (`best.ckpt`) in {best} of {len(finished)} finished runs (tag `evaluated_checkpoint`; copy-last has none)")
+    modes = sorted(set(column(finished, "params.eval.closed_loop")) - {""})
+    if modes:
+        lines.append(f"Closed loop (`eval.closed_loop`, the PredNet family's `rollout/`): {', '.join(modes)}")
     lines.append(f"Written: {time.strftime('%Y-%m-%d %H:%M')}")
     return lines
+
+
+def portable(uri: str) -> str:
+    """A SQLite URI relative to the working directory where the database lies under it, so that a
+    committed report names no machine's folders; other URIs as they are."""
+    if not uri.startswith("sqlite:///"):
+        return uri
+    path = Path(uri.removeprefix("sqlite:///")).expanduser().resolve()
+    return f"sqlite:///{path.relative_to(Path.cwd())}" if path.is_relative_to(Path.cwd()) else uri
 
 
 def swept_values(settings: pd.DataFrame, runs: pd.DataFrame, keys: list[str]) -> list[tuple[str, list]]:
@@ -363,6 +395,33 @@ def comparisons(finished: pd.DataFrame, order: list[str]) -> list[str]:
     return lines
 
 
+def closed_loop_table(histories: pd.DataFrame, finished: pd.DataFrame, order: list[str]) -> pd.DataFrame:
+    """One row per configuration and closed loop: rollout mse_h at each h, mean ± CI over seeds."""
+    rows = []
+    for label in order:
+        ids = finished.run_id[finished.configuration == label]
+        mine = histories[histories.run_id.isin(ids)]
+        modes = {mode: key for mode, key in MODE_CURVES.items() if (mine.key == key).any()} or {"its own": "rollout/mse_h"}
+        for mode, key in modes.items():
+            points = mine[mine.key == key].pivot_table(index="step", columns="run_id", values="value")
+            row = {"configuration": label, "closed loop": mode}
+            for h, values in points.iterrows():
+                row[f"h={h}"] = cell(key, *mean_ci(values)[:2])
+            rows.append(row)
+    return pd.DataFrame(rows).fillna("—")
+
+
+def deviations(runs: pd.DataFrame):
+    """Each model's logged deviations (params deviation.N), once per model."""
+    keys = sorted((key for key in runs if key.startswith("params.deviation.")), key=lambda key: int(key.rsplit(".", 1)[-1]))
+    model = column(runs, "tags.model")
+    lines = []
+    for name in sorted(model.unique()):
+        notes = [note for key in keys for note in runs.loc[model == name, key].dropna().unique() if note]
+        lines += [f"`{name}`: {note}" for note in notes]
+    return ("list", lines) if lines else ("p", "None logged (copy-last has nothing to deviate from; runs older than this report's code logged none).")
+
+
 def failures(failed: pd.DataFrame, settings: pd.DataFrame, keys: list[str]):
     if failed.empty:
         return ("p", "None.")
@@ -382,7 +441,7 @@ def curves(client, finished: pd.DataFrame) -> pd.DataFrame:
     rows = [
         (run_id, key, point.step, point.value)
         for run_id in finished.run_id
-        for key in (*CURVES, BASELINE_CURVE)
+        for key in (*CURVES, BASELINE_CURVE, *MODE_CURVES.values())
         for point in client.get_metric_history(run_id, key)
     ]
     return pd.DataFrame(rows, columns=["run_id", "key", "step", "value"])
@@ -446,73 +505,6 @@ def plot_headline(finished: pd.DataFrame, order: list[str], keys: list[str], pat
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
-
-
-# --- rendering: the same blocks as Markdown and as HTML -----------------------------------------
-
-
-def to_markdown(blocks: list) -> str:
-    parts = []
-    for kind, *content in blocks:
-        if kind in ("h1", "h2"):
-            parts.append("#" * int(kind[1]) + " " + content[0])
-        elif kind == "p":
-            parts.append(content[0])
-        elif kind == "list":
-            parts.append("\n".join(f"- {item}" for item in content[0]))
-        elif kind == "table":
-            parts.append(markdown_table(content[0]))
-        elif kind == "image":
-            parts.append(f"![{content[1]}]({content[0]})")
-        elif kind == "details":
-            parts.append(f"<details><summary>{content[0]}</summary>\n\n{markdown_table(content[1])}\n\n</details>")
-    return "\n\n".join(parts) + "\n"
-
-
-def markdown_table(frame: pd.DataFrame) -> str:
-    cells = frame.astype(str).map(lambda text: text.replace("|", "\\|"))
-    lines = ["| " + " | ".join(map(str, frame.columns)) + " |", "|" + " --- |" * len(frame.columns)]
-    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in cells.itertuples(index=False)])
-
-
-def inline(text: str) -> str:
-    """The Markdown this module writes inside text (`code`, **bold**) as HTML."""
-    text = html.escape(str(text))
-    text = re.sub(r"`([^`]+)`", r"<code>\1</code>", text)
-    return re.sub(r"\*\*([^*]+)\*\*", r"<strong>\1</strong>", text)
-
-
-def html_table(frame: pd.DataFrame) -> str:
-    head = "".join(f"<th>{inline(column)}</th>" for column in frame.columns)
-    body = "".join("<tr>" + "".join(f"<td>{inline(value)}</td>" for value in row) + "</tr>" for row in frame.astype(str).itertuples(index=False))
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-
-STYLE = (
-    "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
-    "table{border-collapse:collapse;font-size:0.9em}td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}"
-    "th{background:#f3f3f3}code{background:#f3f3f3;padding:0 3px}img{max-width:100%}"
-)
-
-
-def to_html(blocks: list, folder: Path, title: str) -> str:
-    parts = []
-    for kind, *content in blocks:
-        if kind in ("h1", "h2"):
-            parts.append(f"<{kind}>{inline(content[0])}</{kind}>")
-        elif kind == "p":
-            parts.append(f"<p>{inline(content[0])}</p>")
-        elif kind == "list":
-            parts.append("<ul>" + "".join(f"<li>{inline(item)}</li>" for item in content[0]) + "</ul>")
-        elif kind == "table":
-            parts.append(html_table(content[0]))
-        elif kind == "image":
-            data = base64.b64encode((folder / content[0]).read_bytes()).decode()
-            parts.append(f'<img src="data:image/png;base64,{data}" alt="{html.escape(content[1])}">')
-        elif kind == "details":
-            parts.append(f"<details><summary>{inline(content[0])}</summary>{html_table(content[1])}</details>")
-    body = "\n".join(parts)
-    return f'<!doctype html>\n<html><head><meta charset="utf-8"><title>{html.escape(title)}</title><style>{STYLE}</style></head>\n<body>\n{body}\n</body></html>\n'
 
 
 if __name__ == "__main__":

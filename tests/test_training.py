@@ -1,0 +1,47 @@
+"""Every trainable model learns: a short training on the minimal world beats the blank frame.
+
+A model that predicts a blank frame scores 1/96 there, half of copy-last's 2/96; the action-blind
+floor is 0.5/96 and a model that uses the action goes below it. ConvLSTM with a sigmoid readout
+sat at exactly 1/96 in every seed (blank is a stationary point of the pixel MSE through a saturated
+sigmoid); this is the test that would have caught it.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hydra.utils import instantiate
+
+from bench.app import prepare
+from bench.metrics import Evaluation
+from bench.task import PredictionTask
+
+BLANK = 1 / 96
+STEPS = 60  # Adam steps of batch 32 at the default lr; every model is below 0.75/96 by then
+
+
+def short_training(make_cfg, overrides: list[str]) -> float:
+    """test/mse after STEPS training steps through the harness's objective, on the real config."""
+    cfg = make_cfg([*overrides, "data.num_sequences.train=1920", "data.num_sequences.val=32", "data.num_sequences.test=128"])
+    torch.manual_seed(0)
+    datamodule, model = prepare(cfg)
+    task = PredictionTask(model, instantiate(cfg.optim), None)
+    optimizer = task.configure_optimizers()
+    for batch in datamodule.train_dataloader():  # 60 batches
+        loss, _ = task.objective(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon)
+    with torch.no_grad():
+        for batch in datamodule.test_dataloader():
+            evaluation.update(model, batch)
+    return evaluation.compute()[0]["test/mse"]
+
+
+@pytest.mark.parametrize("model", ["prednet", "afa", "concat", "convlstm", "convlstm_concat"])
+def test_every_trainable_model_beats_the_blank_frame(make_cfg, model):
+    mse = short_training(make_cfg, [f"model={model}"])
+    assert mse < 0.9 * BLANK, f"{model}: test/mse {mse:.5f} after {STEPS} steps, blank frame {BLANK:.5f}"
+
+
