@@ -81,13 +81,14 @@ def test_a_failing_job_does_not_stop_the_sweep(parallel_sweep):
     assert "model.num_gu=0 is invalid" in (workdir / "reports" / sweep_id / "report.md").read_text()
 
 
-@pytest.mark.parametrize("name", ["gu_ablation", "model_comparison", "paper_minimal", "paper_linetracer"])
+@pytest.mark.parametrize("name", ["gu_ablation", "gu_ablation_matched", "model_comparison", "paper_minimal", "paper_linetracer"])
 def test_presets_compose(make_cfg, name):
     cfg = make_cfg([f"experiment={name}"])
     sweeps = cfg.hydra.sweeper.params or {}
     expected = {
         "gu_ablation": {"model.num_gu": "1,2,4,8", "seed": "0,1,2"},
-        "model_comparison": {"model": "prednet,afa,concat,convlstm,copylast", "seed": "0,1,2"},
+        "gu_ablation_matched": {"model.num_gu": "1,2,4,8", "seed": "0,1,2"},
+        "model_comparison": {"model": "prednet,afa,concat,convlstm,convlstm_concat,copylast", "seed": "0,1,2"},
     }
     assert dict(sweeps) == expected.get(name, {})
     if name.startswith("paper_"):
@@ -105,3 +106,19 @@ def test_preset_forms_and_unknown_preset(capsys):
         sweep.normalise_preset("+experiment=nope", presets)
     assert exit_.value.code == 2
     assert capsys.readouterr().err.strip().startswith("error: experiment=nope: no such preset")
+
+
+def test_gu_ablation_matched_varies_units_not_parameters(make_cfg):
+    """Every configuration of the matched form is within 10% of num_gu=2's parameter count; the
+    units-added form grows with the units (so there the two move together)."""
+    from hydra.utils import instantiate
+
+    def count(overrides):
+        model = instantiate(make_cfg(overrides).model, action_dim=2)
+        return sum(p.numel() for p in model.parameters())
+
+    reference = count(["experiment=gu_ablation_matched", "model.num_gu=2"])
+    assert reference == count(["model=afa"])  # num_gu=2 is the default afa
+    for units in (1, 4, 8):
+        assert abs(count(["experiment=gu_ablation_matched", f"model.num_gu={units}"]) / reference - 1) < 0.10, units
+    assert count(["experiment=gu_ablation", "model.num_gu=8"]) > 3 * reference

@@ -45,8 +45,12 @@ def error_curves(curves: dict[str, list[float]]):
     one_step.set(xlabel="t", ylabel="one-step MSE", title="test/mse_t", yscale="log")
     one_step.legend()
     horizon = range(1, len(curves["rollout/mse_h"]) + 1)
-    rollout.plot(horizon, curves["rollout/mse_h"], marker="o")
-    rollout.set(xlabel="h (steps on own predictions)", ylabel="MSE", title="rollout/mse_h", yscale="log")
+    # The PredNet family is scored in each closed loop (rollout_<mode>/mse_h); other models in their one.
+    modes = {key.split("/")[0].removeprefix("rollout_"): key for key in curves if key.startswith("rollout_")} or {"model": "rollout/mse_h"}
+    for label, key in modes.items():
+        rollout.plot(horizon, curves[key], marker="o", label=label)
+    rollout.set(xlabel="h (step after the context; h = 1 from true frames)", ylabel="MSE", title="closed loop, mse_h", yscale="log")
+    rollout.legend()
     figure.tight_layout()
     return figure
 

@@ -32,7 +32,7 @@ from bench.render import to_html, to_markdown
 HEADLINE = "test/mse"
 TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
 BASELINE = "baseline/copylast_mse"  # copy-last on the same test batches, logged by every run
-CURVES = {"test/mse_t": "t (frame)", "rollout/mse_h": "h (steps on its own predictions)"}
+CURVES = {"test/mse_t": "t (frame)", "rollout/mse_h": "h (step after the context; h = 1 from true frames)"}
 BASELINE_CURVE = "baseline/copylast_mse_t"
 # The PredNet family is scored in each closed loop (bench.metrics.Evaluation); other models have one, rollout/mse_h.
 MODE_CURVES = {"lotter": "rollout_lotter/mse_h", "zero_error": "rollout_zero_error/mse_h"}
@@ -115,6 +115,8 @@ def sweep_runs(client, experiment_ids: list[str], sweep_id: str) -> pd.DataFrame
     """The runs of sweep `sweep_id`: its parent and jobs, and the FINISHED runs of earlier sweeps
     that its jobs reused instead of retraining (tagged REUSED_IN_TAG)."""
     own = search(client, experiment_ids, f"tags.sweep_id = '{sweep_id}'")
+    if own.empty:  # no such sweep (a preset's name is part of its sweeps' ids: never match by LIKE alone)
+        return own
     reused = search(client, experiment_ids, f"tags.{REUSED_IN_TAG} LIKE '%{sweep_id}%'")
     return pd.concat([own, reused], ignore_index=True).drop_duplicates("run_id") if len(reused) else own
 

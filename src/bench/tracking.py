@@ -169,11 +169,18 @@ def config_hash(cfg: DictConfig) -> str:
     return hashlib.sha256(json.dumps(container, sort_keys=True).encode()).hexdigest()[:12]
 
 
+# What a run's results depend on, relative to the repository root: a change here makes its git_sha
+# "-dirty"; written outputs (reports/, a new mlflow.db) do not.
+CODE_PATHS = ("src", "conf", "pyproject.toml", "constraints.txt")
+
+
 def git_sha() -> str:
     here = Path(__file__).resolve().parent
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
+        root = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
+        status = ["git", "status", "--porcelain", "--", *CODE_PATHS]
+        dirty = subprocess.run(status, cwd=root or here, capture_output=True, text=True, timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return (sha + ("-dirty" if dirty else "")) if sha else "unknown"
