@@ -40,8 +40,9 @@ def test_afa_run_logs_everything(workdir):
     assert tags["evaluated_checkpoint"].startswith("best.ckpt (step ")  # the checkpoint with the lowest val/loss
     for name in ("rollout_lotter/mse_h", "rollout_zero_error/mse_h"):  # both closed loops, named
         assert len(client.get_metric_history(run.info.run_id, name)) == 8
-    assert metrics["rollout/mse_closed"] == pytest.approx(metrics["rollout_lotter/mse_closed"])  # eval.closed_loop=lotter
-    assert run.data.params["eval.closed_loop"] == "lotter"
+    assert metrics["rollout/mse_closed"] == metrics["rollout_zero_error/mse_closed"]  # the default eval.closed_loop
+    assert metrics["rollout/mse_closed"] != metrics["rollout_lotter/mse_closed"]
+    assert run.data.params["eval.closed_loop"] == "zero_error"
     deviations = [value for key, value in run.data.params.items() if key.startswith("deviation.")]
     assert any("error_power=2" in d for d in deviations) and any("DevConv" in d for d in deviations)
     artifacts = {a.path for folder in ("", "curves", "frames") for a in client.list_artifacts(run.info.run_id, folder)}

@@ -103,7 +103,7 @@ def test_closed_loop_modes_feed_the_prediction_they_name(mode, fed):
     torch.testing.assert_close(open_loop, closed, rtol=0, atol=1e-6)
     layer0 = errors[:, context:, 0]
     assert (layer0 == 0).all() if mode == "zero_error" else (layer0 > 0).all()
-    assert model.closed_loop == "lotter"  # the default, as coxlab/prednet
+    assert model.closed_loop == "zero_error"  # the default (README: Closed loop)
 
 
 def test_closed_loop_training_objective():

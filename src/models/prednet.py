@@ -78,7 +78,7 @@ class PredNet(nn.Module):
         kernel_size: int = 3,
         pixel_max: float = 1.0,
         action_dim: int = 0,
-        closed_loop: str = "lotter",
+        closed_loop: str = "zero_error",
         height: int | None = None,
         width: int | None = None,
     ):
