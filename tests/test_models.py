@@ -170,7 +170,24 @@ def test_afa_mlp_is_trained():
         assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.mlps.parameters())
         optimizer.step()
     assert all(not torch.equal(a, b) for a, b in zip(before, model.mlps.parameters()))
-    assert model.mlps[0] is model.mlps[0]  # built once, not per call
+
+
+def test_afa_mlp_is_built_once_and_weights_follow_the_action():
+    """One MLP object serves every forward call (the authors' was rebuilt per call), and the unit
+    weights it gives change with the action."""
+    torch.manual_seed(0)
+    model = make("afa")
+    seen = []
+    handles = [mlp.register_forward_hook(lambda module, args, out: seen.append(id(module))) for mlp in model.mlps]
+    frames, actions = inputs()
+    model(frames, actions)
+    first = set(seen)
+    model(frames, actions)
+    assert set(seen) == first == {id(mlp) for mlp in model.mlps}  # the same modules, both calls
+    for handle in handles:
+        handle.remove()
+    right, down = torch.tensor([[1.0, 0.0]]), torch.tensor([[0.0, 1.0]])
+    assert not torch.allclose(model.unit_weights(0, right), model.unit_weights(0, down))
 
 
 def test_afa_units_have_separate_states():

@@ -62,7 +62,8 @@ def test_report_rows_numbers_and_files(store):
     folder = report.write_report(uri, "s1", tmp_path / "reports")
     table = pd.read_csv(folder / "results.csv")
     assert list(table.configuration) == ["num_gu=1", "num_gu=2", "num_gu=10", "copy-last (reference)"]  # 2 before 10
-    assert list(table.n) == [3, 3, 2, 3]  # copy-last: one value per seed and list(table.failed) == [0, 0, 1, 0]
+    assert list(table.n) == [3, 3, 2, 3]  # copy-last: one value per seed
+    assert list(table.failed) == [0, 0, 1, 0]
     row = table.set_index("configuration").loc["num_gu=2"]
     assert row["test/mse_mean"] == pytest.approx(0.005)
     assert row["test/mse_ci95"] == pytest.approx(T_975_2DOF * 0.001 / math.sqrt(3))
