@@ -23,10 +23,10 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from bench import figures, sweep
 from bench.errors import ConfigError
-from models.prednet import CLOSED_LOOP_MODES
 from bench.metrics import Evaluation
 from bench.task import PredictionTask
 from bench.tracking import RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, ui_command
+from models.prednet import CLOSED_LOOP_MODES
 
 log = logging.getLogger("bench")
 

@@ -87,12 +87,15 @@ class Evaluation(torch.nn.Module):
         for name, metric in self.subsets.items():
             metric.update(predictions[:, 1:], target, batch[f"subset/{name}"][:, 1:])
         end = self.context + self.horizon
-        closed = model(frames[:, :end], actions[:, :end], extrap_start=self.context)
-        self.rollout.update(closed[:, self.context : end], frames[:, self.context : end])
-        if isinstance(getattr(model, "closed_loop", None), str):
+        target = frames[:, self.context : end]
+        if isinstance(getattr(model, "closed_loop", None), str):  # the PredNet family: each loop once
             for mode, metric in self.modes.items():
-                closed = model(frames[:, :end], actions[:, :end], extrap_start=self.context, closed_loop=mode)
-                metric.update(closed[:, self.context : end], frames[:, self.context : end])
+                closed = model(frames[:, :end], actions[:, :end], extrap_start=self.context, closed_loop=mode)[:, self.context :]
+                metric.update(closed, target)
+                if mode == model.closed_loop:
+                    self.rollout.update(closed, target)
+        else:
+            self.rollout.update(model(frames[:, :end], actions[:, :end], extrap_start=self.context)[:, self.context :], target)
         if "cf_actions" in batch:
             cf_actions = actions.clone()
             cf_actions[:, -2] = batch["cf_actions"]
