@@ -15,9 +15,9 @@ from bench.app import config_dir
 # A training short enough for tests: a few batches of the real default config.
 QUICK = [
     "trainer.max_epochs=1",
-    "+trainer.limit_train_batches=4",
-    "+trainer.limit_val_batches=1",
-    "+trainer.enable_progress_bar=false",
+    "trainer.limit_train_batches=4",
+    "trainer.limit_val_batches=1",
+    "trainer.enable_progress_bar=false",
     "trainer.log_every_n_steps=1",
     "data.num_sequences.train=128",
     "data.num_sequences.val=32",

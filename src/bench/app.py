@@ -18,14 +18,17 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
 from mlflow.entities import Param
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench import figures, sweep
+from bench import figures, lineage, sweep, trainer_args  # noqa: F401 (trainer_args registers the trainer/lightning config)
+from bench.callbacks import EpochLines, TrainThroughput, ValidateAtMaxSteps
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.task import PredictionTask
-from bench.tracking import RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, ui_command
+from bench.tracking import (
+    RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, resolved_config, source_tags, where_to_view,
+)  # fmt: skip
 from models.prednet import CLOSED_LOOP_MODES
 
 log = logging.getLogger("bench")
@@ -47,6 +50,17 @@ def build(group: str, node: DictConfig, **kwargs):
         if isinstance(cause, (ValueError, TypeError)):
             raise ConfigError.from_component(group, cause) from error
         raise
+
+
+def check_run_keys(cfg: DictConfig) -> None:
+    """The top-level keys of conf/config.yaml, before any of them is used."""
+    seed, threads, force = cfg.seed, cfg.threads, cfg.force
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise ConfigError(f"seed={seed!r} is invalid: use a whole number from 0 to {2**32 - 1}, e.g. seed=0")
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ConfigError(f"threads={threads!r} is invalid: use a whole number of torch threads (1 or more), or threads=null for torch's default")
+    if not isinstance(force, bool):
+        raise ConfigError(f"force={force!r} is invalid: use force=true to rerun a FINISHED configuration, or force=false")
 
 
 def check_settings(cfg: DictConfig, datamodule, model) -> None:
@@ -75,24 +89,6 @@ def check_settings(cfg: DictConfig, datamodule, model) -> None:
         raise ConfigError(f"{key}={channels} must equal the data's channel count ({datamodule.channels}): set {key}={datamodule.channels}")
 
 
-class TrainThroughput(L.Callback):
-    """Sequences per second over training batches only (forward, backward, optimizer)."""
-
-    def __init__(self):
-        self.seconds, self.sequences = 0.0, 0
-
-    def on_train_batch_start(self, trainer, module, batch, batch_idx):
-        self._start = time.perf_counter()
-
-    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
-        self.seconds += time.perf_counter() - self._start
-        self.sequences += len(batch["frames"])
-
-    @property
-    def per_second(self) -> float:
-        return self.sequences / self.seconds if self.seconds else 0.0
-
-
 @torch.no_grad()
 def flops_per_frame(model, batch: dict) -> float:
     frames, actions = batch["frames"], batch["actions"]
@@ -109,7 +105,7 @@ def choice(group: str) -> str:
 def run_tags(cfg: DictConfig) -> dict[str, str]:
     """The tags of a run that need no data: what it is, which code, and its sweep (bench.sweep)."""
     tags = {"model": choice("model"), "data": choice("data"), "seed": str(cfg.seed), "config_hash": config_hash(cfg), "git_sha": git_sha()}
-    return tags | sweep.job_tags()
+    return tags | source_tags() | sweep.job_tags()
 
 
 def run_name(tags: dict[str, str]) -> str:
@@ -155,8 +151,9 @@ def config_lock(checkpoints: Path):
 def train(cfg: DictConfig) -> dict[str, float]:
     """One run: returns the logged scalars. Raises ConfigError before anything is written."""
     uri = cfg.tracking.uri
-    if cfg.get("threads"):
-        torch.set_num_threads(int(cfg.threads))
+    check_run_keys(cfg)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     datamodule, model = prepare(cfg)
     evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets)
@@ -177,7 +174,7 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
         sweep.reuse(client, previous)
         print(
             f"skipped: config_hash {tags['config_hash']} already has FINISHED run {previous.info.run_id} "
-            f"(force=true reruns it); {ui_command(uri)}",
+            f"(force=true reruns it); view it: {where_to_view(uri, experiment_id, previous.info.run_id)}",
             flush=True,
         )
         return previous.data.metrics
@@ -200,7 +197,7 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
         client.set_terminated(run_id, "FAILED")
         raise
     client.set_terminated(run_id, "FINISHED")
-    print_results(scalars, tags, uri)
+    print_results(scalars, tags, where_to_view(uri, experiment_id, run_id))
     return scalars
 
 
@@ -218,10 +215,14 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     if resume is None:
         log_config(client, run_id, cfg)
         log_deviations(client, run_id, task.model)
+        lineage.log_datasets(client, run_id, lineage.dataset_inputs(choice("data"), OmegaConf.to_container(cfg.data, resolve=True), datamodule))
     throughput = TrainThroughput()
     # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
     checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
-    trainer = build("trainer", cfg.trainer, logger=logger, callbacks=[throughput, checkpoint])
+    bar = cfg.trainer.enable_progress_bar
+    bar = sys.stderr.isatty() if bar is None else bar
+    callbacks = [throughput, checkpoint, ValidateAtMaxSteps(), *([] if bar else [EpochLines()])]
+    trainer = build("trainer", cfg.trainer, logger=logger, callbacks=callbacks, enable_progress_bar=bar)
 
     started = time.perf_counter()
     trainable = any(p.requires_grad for p in task.model.parameters())
@@ -230,24 +231,30 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     train_seconds = time.perf_counter() - started
     task.eval()
     # The checkpoint with the lowest val/loss, as a user of ModelCheckpoint expects, not the last weights.
-    trainer.test(task, datamodule=datamodule, verbose=False, ckpt_path="best" if trainable else None)
-    client.set_tag(run_id, "evaluated_checkpoint", evaluated_checkpoint(checkpoint) if trainable else "none (nothing to train)")
-    scalars, curves = task.results
-    scalars.update(
-        {
-            "params": float(sum(p.numel() for p in task.model.parameters())),
-            "flops_per_frame": flops_per_frame(task.model, next(iter(datamodule.test_dataloader()))),
-            "perf/train_seq_per_s": throughput.per_second,
-            "train_time_s": train_seconds,
-        }
-    )
+    best = trainable and bool(checkpoint.best_model_path)  # none if no validation ran (trainer.limit_val_batches=0)
+    scalars, curves = test(trainer, task, datamodule, ckpt_path="best" if best else None)
+    client.set_tag(run_id, "evaluated_checkpoint", evaluated_checkpoint(checkpoint, trainer) if trainable else "none (nothing to train)")
+    scalars.update({"perf/train_seq_per_s": throughput.per_second, "train_time_s": train_seconds})
     log_results(client, run_id, scalars, curves)
     log_artifacts(client, run_id, task.model, datamodule, curves)
+    tags = client.get_run(run_id).data.tags
+    lineage.log_model(cfg.tracking.uri, run_id, task.model, datamodule, resolved_config(cfg), tags)  # after the metrics, which it links
     return scalars
 
 
-def evaluated_checkpoint(checkpoint: ModelCheckpoint) -> str:
+def test(trainer: L.Trainer, task: PredictionTask, datamodule, ckpt_path: str | None = None) -> tuple[dict[str, float], dict[str, list[float]]]:
+    """The test split's scalars (with the model's size and cost) and curves."""
+    trainer.test(task, datamodule=datamodule, verbose=False, ckpt_path=ckpt_path)
+    scalars, curves = task.results
+    scalars["params"] = float(sum(p.numel() for p in task.model.parameters()))
+    scalars["flops_per_frame"] = flops_per_frame(task.model, next(iter(datamodule.test_dataloader())))
+    return scalars, curves
+
+
+def evaluated_checkpoint(checkpoint: ModelCheckpoint, trainer: L.Trainer) -> str:
     """Which weights the test split saw, in words: 'best.ckpt (step 448, val/loss 0.0012)'."""
+    if not checkpoint.best_model_path:
+        return f"final weights (step {trainer.global_step}; no validation ran, so no best.ckpt)"
     step = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=False)["global_step"]
     return f"{Path(checkpoint.best_model_path).name} (step {step}, {checkpoint.monitor} {float(checkpoint.best_model_score):.6g})"
 
@@ -278,7 +285,7 @@ def log_artifacts(client: RetryingClient, run_id: str, model, datamodule, curves
             plt.close(figure)
 
 
-def print_results(scalars: dict[str, float], tags: dict[str, str], uri: str) -> None:
+def print_results(scalars: dict[str, float], tags: dict[str, str], view: str) -> None:
     names = [
         "test/mse", "baseline/copylast_mse", "test/mae", "test/psnr", "test/ssim", "rollout/mse", "rollout/mse_closed",
         "cf/mse", "cf/sensitivity", "test/mse_wrap", "params", "perf/train_seq_per_s", "train_time_s",
@@ -286,7 +293,7 @@ def print_results(scalars: dict[str, float], tags: dict[str, str], uri: str) -> 
     width = max(map(len, names))
     lines = [f"results: model={tags['model']} data={tags['data']} seed={tags['seed']} config_hash={tags['config_hash']}"]
     lines += [f"  {name:<{width}}  {scalars[name]:.6g}" for name in names if name in scalars]
-    lines.append(f"view it: {ui_command(uri)}")
+    lines.append(f"view it: {view}")
     print("\n".join(lines), flush=True)
 
 

@@ -76,9 +76,9 @@ TARGETS = {  # (description, comparison, value)
 }
 
 # A short default run for the harness-overhead row and the sweep row.
-HARNESS_OVERRIDES = ["model=afa", "data=minimal", "trainer.max_epochs=1", "+trainer.enable_progress_bar=false"]
+HARNESS_OVERRIDES = ["model=afa", "data=minimal", "trainer.max_epochs=1", "trainer.enable_progress_bar=false"]
 SWEEP_OVERRIDES = [
-    "model=afa", "seed=0,1,2,3", "threads=1", "force=true", "trainer.max_epochs=2", "+trainer.enable_progress_bar=false",
+    "model=afa", "seed=0,1,2,3", "threads=1", "force=true", "trainer.max_epochs=2", "trainer.enable_progress_bar=false",
 ]  # fmt: skip: default data and a quarter of the default epochs: jobs of about 40 s each on one core.
 # Each parallel worker pays its imports (about 7 s) and the sweep's parent its start and report
 # (about 12 s) whatever the job length; with 20 s jobs that alone held the speed-up to 1.5x.

@@ -33,7 +33,8 @@ from omegaconf import DictConfig
 
 from bench import report
 from bench.errors import ConfigError
-from bench.tracking import RetryingClient, check_uri, ensure_experiment, git_sha, redact, ui_command
+from bench.trainer_args import lightning_defaults
+from bench.tracking import RetryingClient, check_uri, ensure_experiment, git_sha, redact, source_tags, ui_url, where_to_view
 
 log = logging.getLogger("bench")
 
@@ -101,7 +102,7 @@ def log_failure(error: Exception) -> None:
 
 def accept_presets(conf_dir: str):
     """Decorate the `@hydra.main` entry so that `+experiment=NAME` and `experiment=NAME` both work
-    and an unknown NAME ends with one line naming the key.
+    and an unknown NAME ends with one line naming the key (and old `+trainer.NAME=` forms work).
 
     conf/config.yaml has `experiment: null` in its defaults, so Hydra takes only `experiment=NAME`
     (`+experiment=NAME` would add a second entry); the '+' is dropped from sys.argv before Hydra
@@ -121,8 +122,11 @@ def accept_presets(conf_dir: str):
 
 
 def normalise_preset(arg: str, presets: Path) -> str:
-    """`+experiment=NAME` as `experiment=NAME`, after checking that every NAME (a,b sweeps) exists."""
+    """`+experiment=NAME` as `experiment=NAME`, after checking that every NAME (a,b sweeps) exists;
+    `+trainer.NAME=value` (needed before every Trainer argument was a key) as `trainer.NAME=value`."""
     key, _, value = arg.lstrip("+").partition("=")
+    if arg.startswith("+trainer.") and key.removeprefix("trainer.") in lightning_defaults():
+        return arg[1:]
     if key != "experiment" or not value:
         return arg
     for name in value.split(","):
@@ -159,19 +163,24 @@ class SweepCallback(Callback):
         preset = config.hydra.runtime.choices.get("experiment")
         # the random part keeps two sweeps started in the same second apart (runs, report folders)
         self.sweep_id = f"{preset or 'sweep'}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
+        tags = {
+            "sweep_id": self.sweep_id,
+            "sweep_parent": "true",
+            "command": redact(shlex.join(["python", "-m", "bench", *sys.argv[1:]])),  # no user:password@ of a URI
+            "git_sha": git_sha(),
+            **source_tags(),
+            **({"preset": preset} if preset else {}),
+        }
+        dirty = ": UNCOMMITTED changes to code or config; every run is tagged git_dirty=true" if tags.get("git_dirty") == "true" else ""
+        print(f"sweep {self.sweep_id} from {tags['git_sha']}{dirty}", flush=True)  # the first line, before MLflow's
         with stop_on_error():
             check_uri(uri)
             self.experiment_id = ensure_experiment(uri, config.tracking.experiment)  # creates the database, once, here
-            tags = {
-                "sweep_id": self.sweep_id,
-                "sweep_parent": "true",
-                "command": redact(shlex.join(["python", "-m", "bench", *sys.argv[1:]])),  # no user:password@ of a URI
-                "git_sha": git_sha(),
-                **({"preset": preset} if preset else {}),
-            }
             self.parent_id = RetryingClient(uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
         os.environ[SWEEP_ID], os.environ[PARENT_RUN_ID] = self.sweep_id, self.parent_id
-        print(f"sweep {self.sweep_id}: MLflow parent run {self.parent_id}; the report goes to {Path(self.reports_dir) / self.sweep_id}/", flush=True)
+        print(f"  parent run: {where_to_view(uri, self.experiment_id, self.parent_id)}", flush=True)
+        print(f"  its runs: {ui_url(uri, self.experiment_id)} (search tags.sweep_id = '{self.sweep_id}')", flush=True)
+        print(f"  the report goes to {Path(self.reports_dir) / self.sweep_id}/", flush=True)
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         for name in (SWEEP_ID, PARENT_RUN_ID):
@@ -202,5 +211,5 @@ class SweepCallback(Callback):
         except Exception:
             log.exception("sweep %s: the report could not be written; retry with `python -m bench.report %s`", self.sweep_id, self.sweep_id)
             return None
-        print(f"report: {folder / 'report.md'} (also report.html, results.csv); {ui_command(uri)}", flush=True)
+        print(f"report: {folder / 'report.md'} (also report.html, results.csv); view the sweep: {where_to_view(uri, self.experiment_id, self.parent_id)}", flush=True)
         return folder

@@ -24,11 +24,13 @@ import pandas as pd
 from lightning.pytorch.loggers import MLFlowLogger
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
+from mlflow.tracking.context.default_context import DefaultRunContext
 from omegaconf import DictConfig, OmegaConf
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
 from bench.errors import ConfigError
+from bench.trainer_args import lightning_defaults
 
 # How long one SQLite statement waits for another process's write lock before it raises
 # "database is locked" (Python's default is 5 s); retry_locked then retries the whole call.
@@ -74,6 +76,21 @@ def ui_command(uri: str) -> str:
     if uri.startswith("sqlite:///"):
         uri = "sqlite:///" + str(Path(uri[len("sqlite:///") :]).expanduser().resolve())
     return f"mlflow ui --backend-store-uri {uri}"
+
+
+def ui_url(uri: str, experiment_id: str, run_id: str | None = None) -> str:
+    """The MLflow UI's page of a run (or of the experiment's runs) for a store at `uri`: the
+    server's own address, or `mlflow ui`'s default one for a SQLite file. MLflow 3.18's UI picks
+    its workflow (GenAI, the default, or Model training) per browser, not per experiment kind; the
+    link asks for Model training."""
+    base = redact(uri).rstrip("/") if uri.startswith(("http://", "https://")) else "http://127.0.0.1:5000"
+    return f"{base}/#/experiments/{experiment_id}/runs" + (f"/{run_id}" if run_id else "") + "?workflowType=machine_learning"
+
+
+def where_to_view(uri: str, experiment_id: str, run_id: str | None = None) -> str:
+    """'mlflow ui ..., then open URL' for a SQLite file; the URL alone for a server."""
+    url = ui_url(uri, experiment_id, run_id)
+    return url if uri.startswith(("http://", "https://")) else f"{ui_command(uri)}, then open {url}"
 
 
 _retrying = threading.local()
@@ -139,6 +156,11 @@ def sqlite_init_lock(uri: str):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+# MLflow 3's UI opens an experiment by its kind; untagged, it guesses and may land on the GenAI
+# onboarding page ("Send your first trace") instead of the runs.
+EXPERIMENT_KIND, MODEL_TRAINING = "mlflow.experimentKind", "custom_model_development"
+
+
 def ensure_experiment(uri: str, name: str) -> str:
     """The id of experiment `name` at `uri`, created (with the database) if needed."""
     client = RetryingClient(uri)
@@ -146,9 +168,11 @@ def ensure_experiment(uri: str, name: str) -> str:
     def get_or_create() -> str:
         experiment = client.get_experiment_by_name(name)
         if experiment is not None:
+            if EXPERIMENT_KIND not in experiment.tags:  # made before the harness set it
+                client.set_experiment_tag(experiment.experiment_id, EXPERIMENT_KIND, MODEL_TRAINING)
             return experiment.experiment_id
         try:
-            return client.create_experiment(name)
+            return client.create_experiment(name, tags={EXPERIMENT_KIND: MODEL_TRAINING})
         except mlflow.exceptions.MlflowException as error:  # created meanwhile by a parallel job
             if any(text in str(error) for text in LOCKED):
                 raise  # retry_locked tries again
@@ -158,7 +182,13 @@ def ensure_experiment(uri: str, name: str) -> str:
 
 
 def config_hash(cfg: DictConfig) -> str:
+    """12 hex digits of the resolved config without UNHASHED_KEYS and without Trainer arguments left
+    at Lightning's default (a Lightning release that adds an argument changes no hash)."""
     container = OmegaConf.to_container(cfg, resolve=True)
+    trainer = container.get("trainer", {})
+    for name, default in lightning_defaults().items():
+        if name in trainer and trainer[name] == default:
+            del trainer[name]
     for key in UNHASHED_KEYS:
         *parents, leaf = key.split(".")
         node = container
@@ -174,16 +204,38 @@ def config_hash(cfg: DictConfig) -> str:
 CODE_PATHS = ("src", "conf", "pyproject.toml", "constraints.txt")
 
 
-def git_sha() -> str:
+def git_state() -> dict[str, str]:
+    """The checkout this code runs from: {sha, dirty ("true"/"false"), branch, url}; {} outside git."""
     here = Path(__file__).resolve().parent
+
+    def git(*args: str, cwd: Path = here) -> str:
+        return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=5).stdout.strip()
+
     try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
-        root = subprocess.run(["git", "rev-parse", "--show-toplevel"], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
-        status = ["git", "status", "--porcelain", "--", *CODE_PATHS]
-        dirty = subprocess.run(status, cwd=root or here, capture_output=True, text=True, timeout=5).stdout.strip()
+        sha, root = git("rev-parse", "HEAD"), git("rev-parse", "--show-toplevel")
+        if not sha:
+            return {}
+        dirty = git("status", "--porcelain", "--", *CODE_PATHS, cwd=Path(root or here))
+        return {"sha": sha, "dirty": str(bool(dirty)).lower(), "branch": git("rev-parse", "--abbrev-ref", "HEAD"), "url": redact(git("remote", "get-url", "origin"))}
     except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return (sha + ("-dirty" if dirty else "")) if sha else "unknown"
+        return {}
+
+
+def git_sha() -> str:
+    """HEAD's sha, with "-dirty" if code or config differ from it; "unknown" outside git."""
+    state = git_state()
+    return state["sha"] + ("-dirty" if state["dirty"] == "true" else "") if state else "unknown"
+
+
+def source_tags() -> dict[str, str]:
+    """MLflow's standard source and git tags, as mlflow.start_run sets them (its git tags need
+    GitPython; these come from git itself), and `git_dirty`."""
+    tags = DefaultRunContext().tags()  # mlflow.user, mlflow.source.name, mlflow.source.type
+    state = git_state()
+    if state:
+        tags |= {"mlflow.source.git.commit": state["sha"], "mlflow.source.git.branch": state["branch"], "git_dirty": state["dirty"]}
+        tags |= {"mlflow.source.git.repoURL": state["url"]} if state["url"] else {}
+    return tags
 
 
 class RunLogger(MLFlowLogger):
@@ -207,10 +259,16 @@ def redact(uri: str) -> str:
     return re.sub(r"//[^/@]*@", "//", uri)
 
 
-def log_config(client: RetryingClient, run_id: str, cfg: DictConfig) -> None:
-    """The resolved config as an artifact and as params named like overrides (model.num_gu)."""
+def resolved_config(cfg: DictConfig) -> dict:
+    """The resolved config as plain containers, fit to be logged (no user:password@ in the URI)."""
     container = OmegaConf.to_container(cfg, resolve=True)
     container["tracking"]["uri"] = redact(container["tracking"]["uri"])
+    return container
+
+
+def log_config(client: RetryingClient, run_id: str, cfg: DictConfig) -> None:
+    """The resolved config as an artifact and as params named like overrides (model.num_gu)."""
+    container = resolved_config(cfg)
     client.log_text(run_id, OmegaConf.to_yaml(OmegaConf.create(container)), "config.yaml")
     flat = pd.json_normalize(container, sep=".").iloc[0].to_dict()
     params = [Param(key, str(value)[:6000]) for key, value in sorted(flat.items())]

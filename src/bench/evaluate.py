@@ -1,0 +1,106 @@
+"""`python -m bench.evaluate RUN_ID [KEY=VALUE ...]`: evaluate a run's logged model again from the
+tracking store alone (no checkpoint, no shared disk), on the test split it was trained for or on
+another setting of its world, as a new run that points at the first (tag `evaluates_run`).
+
+    python -m bench.evaluate RUN_ID                             # the same test split: the same test/mse
+    python -m bench.evaluate RUN_ID data.seed=7                 # another draw of the world
+    python -m bench.evaluate RUN_ID data.policy=sticky eval.horizon=6
+    MLFLOW_TRACKING_URI=http://mlflow.lab:5000 python -m bench.evaluate RUN_ID
+
+Overrides are keys of the trained run's config under data. and eval.; the weights are fixed, so
+every other key is refused. The store is --tracking-uri, else $MLFLOW_TRACKING_URI, else
+sqlite:///mlflow.db (the default of `python -m bench`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import mlflow
+import mlflow.pytorch
+import yaml
+from mlflow.exceptions import MlflowException
+from omegaconf import OmegaConf
+
+from bench import lineage
+from bench.app import build, check_settings, log_artifacts, print_results, test
+from bench.errors import ConfigError
+from bench.metrics import Evaluation
+from bench.task import PredictionTask
+from bench.tracking import RetryingClient, check_uri, git_sha, log_config, log_results, redact, source_tags, where_to_view
+
+OVERRIDABLE = ("data.", "eval.")
+
+
+def apply_overrides(cfg, overrides: list[str]) -> None:
+    """KEY=VALUE (YAML values) onto the trained run's config, for existing data./eval. keys only."""
+    for override in overrides:
+        key, equals, value = override.partition("=")
+        if not equals or not key.startswith(OVERRIDABLE):
+            raise ConfigError(f"{override!r}: only KEY=VALUE overrides of data.* and eval.* keys apply to a trained model (its weights are fixed)")
+        if OmegaConf.select(cfg, key, default=KeyError) is KeyError:
+            raise ConfigError(f"{key} is not a key of the trained run's config: check the spelling against its config.yaml artifact")
+        OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)
+
+
+def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
+    check_uri(uri)
+    client = RetryingClient(uri)
+    try:
+        source = client.get_run(run_id)
+    except MlflowException:
+        raise ConfigError(f"RUN_ID={run_id}: no such run at {redact(uri)}: copy the id from the run's page, or point --tracking-uri at its store") from None
+    model_uri = lineage.logged_model_uri(client, run_id)
+    if model_uri is None:
+        raise ConfigError(f"run {run_id} has no logged model (it was trained before bench logged models, or did not finish): retrain it with force=true")
+    mlflow.set_tracking_uri(uri)
+    cfg = OmegaConf.create(mlflow.models.get_model_info(model_uri).metadata["config"])
+    apply_overrides(cfg, overrides)
+    cfg.tracking.uri = redact(uri)
+    model = mlflow.pytorch.load_model(model_uri, map_location="cpu")
+    if hasattr(model, "closed_loop"):  # the PredNet family's configured loop follows eval.closed_loop
+        model.closed_loop = cfg.eval.closed_loop
+    datamodule = build("data", cfg.data)
+    check_settings(cfg, datamodule, model)
+    datamodule.setup()
+    task = PredictionTask(model, None, Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets))
+    trainer = build("trainer", cfg.trainer, logger=False, callbacks=[], enable_progress_bar=False, enable_checkpointing=False)
+
+    known = source.data.tags
+    tags = {key: known[key] for key in ("model", "data") if key in known} | {"seed": str(cfg.data.get("seed", known.get("seed", "")))}
+    tags |= {"data_hash": datamodule.data_hash, "git_sha": git_sha(), **source_tags(), "evaluates_run": run_id, "evaluated_model": model_uri}
+    tags |= {"evaluate_overrides": " ".join(overrides)} if overrides else {}
+    run_id_new = client.create_run(source.info.experiment_id, run_name=f"eval-{source.info.run_name}", tags=tags).info.run_id
+    try:
+        log_config(client, run_id_new, cfg)
+        lineage.log_datasets(client, run_id_new, lineage.dataset_inputs(tags.get("data", "data"), OmegaConf.to_container(cfg.data), datamodule, splits=("test",)))
+        task.eval()
+        scalars, curves = test(trainer, task, datamodule)
+        log_results(client, run_id_new, scalars, curves)
+        log_artifacts(client, run_id_new, model, datamodule, curves)
+    except BaseException:
+        client.set_terminated(run_id_new, "FAILED")
+        raise
+    client.set_terminated(run_id_new, "FINISHED")
+    print(f"evaluated {model_uri} of run {run_id} as run {run_id_new}", flush=True)
+    print_results(scalars, {**tags, "config_hash": known.get("config_hash", "?")}, where_to_view(uri, source.info.experiment_id, run_id_new))
+    return scalars
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m bench.evaluate", description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_id", metavar="RUN_ID", help="the MLflow run whose logged model to evaluate")
+    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="data.* and eval.* settings to evaluate under")
+    parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"), help="the tracking store holding the run")
+    args = parser.parse_args(argv)
+    try:
+        evaluate(args.run_id, args.overrides, args.tracking_uri)
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    main()
