@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Services for tests/test_server.py: PostgreSQL's binaries (initdb, pg_ctl, postgres). The test
-# starts its own throwaway cluster (in a temporary folder, on a free loopback port, as an
-# unprivileged user when run as root) and its own `mlflow server`, and stops both.
+# Services for the tests: PostgreSQL's binaries (initdb, pg_ctl, postgres) for tests/test_server.py
+# and Chromium for tests/test_browser.py. The server test starts its own throwaway cluster (in a
+# temporary folder, on a free loopback port, as an unprivileged user when run as root) and its own
+# `mlflow server`, and stops both.
 # Installs Debian's `postgresql` package only when the binaries are missing, and exports
 # BENCH_PG_BIN (the folder holding them) when sourced, as .ci/run does.
 set -euo pipefail
@@ -27,6 +28,15 @@ if ! pg_bin=$(find_pg_bin); then
     # The package's default cluster (port 5432), if it starts, is not used: the test makes its own.
     $sudo apt-get install -y -qq --no-install-recommends postgresql >&2
     pg_bin=$(find_pg_bin) || { echo "services: postgresql installed but initdb/pg_ctl not found" >&2; exit 1; }
+fi
+# Chromium for tests/test_browser.py (MLflow's UI and the reports in a real browser), from Debian.
+if [ ! -x "${BENCH_CHROMIUM:-/usr/bin/chromium}" ]; then
+    echo "services: Chromium not found; installing Debian's chromium package" >&2
+    sudo=""
+    if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
+    export DEBIAN_FRONTEND=noninteractive
+    $sudo apt-get update -qq
+    $sudo apt-get install -y -qq --no-install-recommends chromium >&2
 fi
 # As root the test runs PostgreSQL as BENCH_PG_USER (default nobody), which refuses to run as root.
 if [ "$(id -u)" = 0 ] && ! id "${BENCH_PG_USER:-nobody}" >/dev/null 2>&1; then

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import time
 
+import mlflow
+import mlflow.pytorch
 import pytest
+import torch
 from mlflow.tracking import MlflowClient
 
 from bench.app import prepare
@@ -47,6 +51,46 @@ def test_afa_run_logs_everything(workdir):
     assert any("error_power=2" in d for d in deviations) and any("DevConv" in d for d in deviations)
     artifacts = {a.path for folder in ("", "curves", "frames") for a in client.list_artifacts(run.info.run_id, folder)}
     assert {"config.yaml", "curves/mse_t.csv", "curves/error_curves.png", "frames/predictions.png", "frames/units.png"} <= artifacts
+    # MLflow's own conventions: the experiment's kind, the standard source and git tags, the data as
+    # dataset inputs (one per split, digest = its content hash), the evaluated model as a logged model.
+    experiment = client.get_experiment(run.info.experiment_id)
+    assert experiment.tags["mlflow.experimentKind"] == "custom_model_development"
+    assert tags["mlflow.source.type"] == "LOCAL" and tags["mlflow.source.name"].endswith("__main__.py") and tags["mlflow.user"]
+    assert tags["mlflow.source.git.commit"] == tags["git_sha"].removesuffix("-dirty") and tags["git_dirty"] in ("true", "false")
+    inputs = {i.tags[0].value: i.dataset for i in run.inputs.dataset_inputs}
+    assert set(inputs) == {"train", "validation", "test"} and {d.name for d in inputs.values()} == {"minimal"}
+    assert len({d.digest for d in inputs.values()}) == 3 and json.loads(inputs["test"].profile)["sequences"] == 64
+    (model,) = run.outputs.model_outputs
+    mlflow.set_tracking_uri(f"sqlite:///{workdir / 'mlflow.db'}")
+    info = mlflow.models.get_model_info(f"models:/{model.model_id}")
+    assert info.metadata["config"]["model"]["num_gu"] == 2 and info.signature.inputs.input_names() == ["frames", "actions"]
+    loaded = mlflow.pytorch.load_model(f"models:/{model.model_id}")
+    best = torch.load(workdir / "checkpoints" / tags["config_hash"] / "best.ckpt", map_location="cpu", weights_only=False)["state_dict"]
+    assert type(loaded).__name__ == "AFAPredNet"
+    for key, value in loaded.state_dict().items():  # the logged weights are the evaluated ones
+        assert torch.equal(value, best[f"model.{key}"]), key
+    assert f"/#/experiments/{run.info.experiment_id}/runs/{run.info.run_id}?workflowType=machine_learning" in result.stdout
+
+
+def test_trainer_arguments_need_no_plus_and_max_steps_ends_with_a_validation(workdir):
+    """trainer.max_steps (not in default.yaml) is a key; a run it stops mid-epoch still validates,
+    so the evaluated weights are best.ckpt at that step. Without a terminal: one line per epoch."""
+    quick = [arg for arg in QUICK if "limit_train_batches" not in arg]
+    result = run_cli([*quick, "trainer.max_steps=3", "trainer.max_epochs=2"], workdir)
+    assert result.returncode == 0, result.stderr[-3000:]
+    _, run = only_run(workdir)
+    assert run.data.params["trainer.max_steps"] == "3"
+    assert run.data.tags["evaluated_checkpoint"].startswith("best.ckpt (step 3, val/loss ")
+
+
+def test_piped_output_gets_a_line_per_epoch_not_a_bar(workdir):
+    args = [arg for arg in QUICK if "enable_progress_bar" not in arg] + ["trainer.max_epochs=2"]
+    result = run_cli(args, workdir)  # stdout and stderr are pipes here
+    assert result.returncode == 0, result.stderr[-3000:]
+    output = result.stdout + result.stderr
+    assert "\r" not in output, "a progress bar wrote carriage returns into the log"
+    epochs = [line for line in output.splitlines() if " - epoch " in line]
+    assert len(epochs) == 2 and "epoch 2/2  step 8/8  train/loss " in epochs[1] and "val/mse " in epochs[1], epochs
 
 
 def test_copylast_run_is_the_zero_line(workdir):
@@ -109,6 +153,9 @@ def test_unreachable_server_answers_within_30_s(make_cfg):
     [
         (["model.mlp_hidden=0"], "error: model.mlp_hidden=0 is invalid: use 1 or more hidden units (the paper uses 4)"),
         (["+experiment=nope"], "error: experiment=nope: no such preset in conf/experiment/; choose one of: gu_ablation,"),
+        (["seed=abc"], "error: seed='abc' is invalid: use a whole number from 0 to 4294967295, e.g. seed=0"),
+        (["threads=0"], "error: threads=0 is invalid: use a whole number of torch threads (1 or more)"),
+        (["force=maybe"], "error: force='maybe' is invalid: use force=true"),
     ],
 )
 def test_bad_input_on_the_command_line(workdir, args, line):

@@ -194,3 +194,29 @@ def test_committed_tracking_configs_hold_no_credentials():
     for path in Path(config_dir()).rglob("*.yaml"):
         text = path.read_text()
         assert "PASSWORD=" not in text and not any("://" in word and "@" in word for word in text.split()), path
+
+
+def test_a_logged_model_is_evaluated_again_from_the_server_alone(server, server_sweep, tmp_path):
+    """`python -m bench.evaluate RUN_ID` in another folder, with the training's checkpoints deleted:
+    the model comes from the server, and on the same test split it scores the same test/mse."""
+    url, _ = server
+    workdir, result, _ = server_sweep
+    assert result.returncode == 0, result.stderr[-3000:]
+    shutil.rmtree(workdir / "checkpoints")
+    experiment = rest(url, "experiments/get-by-name", experiment_name="bench")["experiment"]
+    assert {tag["key"]: tag["value"] for tag in experiment["tags"]}["mlflow.experimentKind"] == "custom_model_development"
+    runs = rest(url, "runs/search", {"experiment_ids": [experiment["experiment_id"]], "filter": "tags.model = 'afa'"})["runs"]
+    source = next(run for run in runs if run["info"]["status"] == "FINISHED")
+    run_id = source["info"]["run_id"]
+    env = {"MLFLOW_TRACKING_URI": url}
+    evaluated = subprocess.run([sys.executable, "-m", "bench.evaluate", run_id], cwd=tmp_path, capture_output=True, text=True, timeout=300, env={**os.environ, **env})
+    assert evaluated.returncode == 0, evaluated.stderr[-3000:]
+    assert not (tmp_path / "checkpoints").exists()
+    again = rest(url, "runs/search", {"experiment_ids": [experiment["experiment_id"]], "filter": f"tags.evaluates_run = '{run_id}'"})["runs"]
+    assert len(again) == 1 and again[0]["info"]["status"] == "FINISHED"
+    metrics = {run["info"]["run_id"]: {m["key"]: m["value"] for m in run["data"]["metrics"]} for run in (source, again[0])}
+    first, second = metrics[run_id]["test/mse"], metrics[again[0]["info"]["run_id"]]["test/mse"]
+    print(f"test/mse trained {first:.6g}, evaluated again from the server {second:.6g}")
+    assert second == pytest.approx(first, rel=1e-6)
+    inputs = again[0]["inputs"]["dataset_inputs"]
+    assert [i["tags"][0]["value"] for i in inputs] == ["test"] and inputs[0]["dataset"]["name"] == "minimal"

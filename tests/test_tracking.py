@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from omegaconf import OmegaConf
+from omegaconf import OmegaConf, open_dict
 
 from bench.errors import ConfigError
 from bench.tracking import check_uri, config_hash, redact, ui_command
@@ -32,6 +32,24 @@ def test_config_hash_ignores_where_results_go():
     for changed in ({**base, "model": {"num_gu": 4}}, {**base, "trainer": {"max_epochs": 9}}):
         assert config_hash(OmegaConf.create(base)) != config_hash(OmegaConf.create(changed))
     assert config_hash(OmegaConf.create(base)) == config_hash(OmegaConf.create(moved))
+
+
+def test_trainer_arguments_at_lightnings_default_stay_out_of_the_hash(make_cfg):
+    """Every Trainer argument is a key (no `+`), and one left at Lightning's default changes no
+    config_hash, so a Lightning release that adds an argument does not orphan every run."""
+
+    def hashed(overrides, without=()):
+        cfg = make_cfg(overrides)
+        with open_dict(cfg):
+            del cfg["hydra"]  # as hydra.main hands it to the app
+            for key in without:  # as if this Lightning had no such argument
+                del cfg.trainer[key]
+        return config_hash(cfg)
+
+    base = make_cfg([])
+    assert base.trainer.max_steps == -1 and base.trainer.gradient_clip_val is None
+    assert hashed([]) == hashed([], without=["max_steps", "gradient_clip_val", "model_registry"])
+    assert hashed(["trainer.max_steps=100"]) != hashed([]) != hashed(["trainer.precision=bf16-mixed"])
 
 
 def test_ui_command_is_absolute(tmp_path, monkeypatch):
