@@ -13,6 +13,7 @@ from mlflow.tracking import MlflowClient
 from bench import report
 
 T_975_2DOF = 4.302652729911275  # scipy.stats.t.ppf(0.975, 2): three seeds
+CLEAN = {"git_sha": "abc123"}  # one commit, no uncommitted changes
 
 
 def add_run(client, experiment_id, params: dict, tags: dict, test_mse: float | None, status: str = "FINISHED") -> str:
@@ -44,16 +45,23 @@ def store(tmp_path_factory):
     values = {"1": [0.010, 0.011, 0.012], "2": [0.004, 0.005, 0.006], "10": [0.009, 0.010]}
     for num_gu, mses in values.items():  # written out of order on purpose
         for seed, mse in enumerate(mses):
-            tags = {"model": "afa", "data": "minimal", "seed": str(seed), "sweep_id": "s1", "mlflow.parentRunId": parent.info.run_id}
+            tags = {"model": "afa", "data": "minimal", "seed": str(seed), "sweep_id": "s1", "mlflow.parentRunId": parent.info.run_id, **CLEAN}
+            tags["config_hash"] = f"h{num_gu}s{seed}"
             add_run(client, experiment_id, {"seed": seed, "model.num_gu": num_gu}, tags, mse)
-    failed = {"model": "afa", "data": "minimal", "seed": "2", "sweep_id": "s1", "mlflow.parentRunId": parent.info.run_id}
+    # another sweep's run, reused by sweep "s11": an id that contains "s1" must not pull it into s1
+    other = {"model": "afa", "data": "minimal", "seed": "0", "sweep_id": "s11-source", report.REUSED_IN_TAG: "s11", **CLEAN}
+    add_run(client, experiment_id, {"seed": 0, "model.num_gu": "2"}, other, 0.5)
+    failed = {"model": "afa", "data": "minimal", "seed": "2", "sweep_id": "s1", "mlflow.parentRunId": parent.info.run_id, **CLEAN}
     failed_id = add_run(client, experiment_id, {"seed": 2, "model.num_gu": "10"}, failed, None, status="FAILED")
     client.set_tag(failed_id, "error", "RuntimeError: out of memory")
 
     comparison = client.create_experiment("comparison")
     for model, extra in (("prednet", {}), ("afa", {"model.num_gu": 2})):
         for seed in (0, 1):
-            add_run(client, comparison, {"seed": seed, "model._target_": model, **extra}, {"model": model, "data": "minimal", "seed": str(seed)}, 0.01)
+            code = {"git_sha": "abc123-dirty" if model == "afa" else "abc123"}  # one run set from uncommitted code
+            add_run(client, comparison, {"seed": seed, "model._target_": model, **extra}, {"model": model, "data": "minimal", "seed": str(seed), **code}, 0.01)
+    single = client.create_experiment("single-seed")  # one seed: every setting that is 0 equals the seed
+    add_run(client, single, {"seed": 0, "train.extrap_from_epoch": 0, "model.num_gu": 2}, {"model": "afa", "data": "minimal", "seed": "0", **CLEAN}, 0.01)
     return uri, client, parent.info.run_id, tmp_path
 
 
@@ -68,9 +76,11 @@ def test_report_rows_numbers_and_files(store):
     assert row["test/mse_mean"] == pytest.approx(0.005)
     assert row["test/mse_ci95"] == pytest.approx(T_975_2DOF * 0.001 / math.sqrt(3))
     assert row["params_mean"] == 1000 and math.isnan(row["test/ssim_mean"])  # never logged: empty, not zero
+    assert row["git_sha"] == "abc123" and row["config_hash"] == "h2s0 h2s1 h2s2" and len(row["run_id"].split()) == 3
     assert table.set_index("configuration").loc["copy-last (reference)", "test/mse_mean"] == pytest.approx(2 / 96)
 
     markdown = (folder / "report.md").read_text()
+    assert "Code: one clean commit, `abc123`, for all 9 runs" in markdown
     assert "`model.num_gu`: 1, 2, 10" in markdown and "`seed`: 0, 1, 2" in markdown
     assert "Lowest test/mse: **num_gu=2**" in markdown
     assert "`num_gu=1` vs `num_gu=2`: +0.006 (+120%); **larger than the seed spread**" in markdown
@@ -97,3 +107,23 @@ def test_settings_that_follow_the_model_are_not_swept(store):
     table = pd.read_csv(report.write_report(uri, "comparison", tmp_path / "reports") / "results.csv")
     assert list(table.configuration) == ["afa", "prednet", "copy-last (reference)"]
     assert "model.num_gu" not in table.columns
+
+
+def test_a_reference_report_needs_one_clean_commit(store, capsys):
+    """--require-clean writes a report of runs from one clean commit and refuses one with runs from
+    uncommitted code (exit 2, one line), which without the flag says so in its header."""
+    uri, _, _, tmp_path = store
+    assert report.main(["s1", "--tracking-uri", uri, "--out", str(tmp_path / "clean"), "--require-clean"]) == 0
+    assert report.main(["comparison", "--tracking-uri", uri, "--out", str(tmp_path / "mixed"), "--require-clean"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("error: comparison: not a reference report: **MIXED**: the runs come from 2 code versions") and "\n" not in error
+    assert not (tmp_path / "mixed").exists()
+    markdown = (report.write_report(uri, "comparison", tmp_path / "reports") / "report.md").read_text()
+    assert "Code: **MIXED**: the runs come from 2 code versions (`abc123`, `abc123-dirty`)" in markdown
+
+
+def test_a_setting_equal_to_the_seed_is_still_a_setting(store):
+    """With one seed (0), train.extrap_from_epoch=0 equals the seed in every run: it stays listed."""
+    uri, _, _, tmp_path = store
+    markdown = (report.write_report(uri, "single-seed", tmp_path / "reports") / "report.md").read_text()
+    assert "train.extrap_from_epoch" in markdown and "data.seed" not in markdown

@@ -94,6 +94,25 @@ def test_presets_compose(make_cfg, name):
     if name.startswith("paper_"):
         assert cfg.model.mlp_hidden == 4 and cfg.optim.lr == 0.001 and (cfg.data.height, cfg.data.width) == (8, 12)
         assert len(cfg.model.stack_sizes) == {"paper_minimal": 2, "paper_linetracer": 3}[name]
+        assert cfg.model.kernel_size == 3 and cfg.model.num_gu == 2
+        # "the maximum iteration was set to be 100,000": optimizer steps, with no epoch limit
+        assert cfg.trainer.max_steps == 100_000 and cfg.trainer.max_epochs is None
+        assert cfg.model.error_power == 1  # PredNet's loss; the default's 2 is this project's deviation
+
+
+def test_paper_presets_differ_from_the_default_run(make_cfg):
+    """A paper preset is not the default AFA run under another name (it once had its config_hash)."""
+    from bench.tracking import config_hash
+    from omegaconf import open_dict
+
+    def hashed(overrides):
+        cfg = make_cfg(overrides)
+        with open_dict(cfg):
+            del cfg["hydra"]
+        return config_hash(cfg)
+
+    assert hashed(["experiment=paper_minimal"]) != hashed(["model=afa", "data=minimal"])
+    assert hashed(["experiment=paper_linetracer"]) != hashed(["model=afa", "data=linetracer"])
 
 
 def test_preset_forms_and_unknown_preset(capsys):

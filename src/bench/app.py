@@ -161,7 +161,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
 
     client = RetryingClient(uri)
     experiment_id = ensure_experiment(uri, cfg.tracking.experiment)
-    tags = {**run_tags(cfg), "data_hash": datamodule.data_hash}
+    tags = {**run_tags(cfg), "data_hash": datamodule.data_hash, "torch_threads": str(torch.get_num_threads())}
     checkpoints = Path(cfg.checkpoint_dir) / tags["config_hash"]
     with config_lock(checkpoints):
         return train_locked(cfg, datamodule, task, client, experiment_id, tags, checkpoints)
@@ -172,9 +172,13 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
     previous = latest_run(client, experiment_id, tags["config_hash"])
     if previous is not None and previous.info.status == "FINISHED" and not cfg.force:
         sweep.reuse(client, previous)
+        # threads stay out of config_hash (like the CPU model, they change sums in the 4th digit, not
+        # the configuration), but a skip that hides another thread count says so
+        before = previous.data.tags.get("torch_threads")
+        threads = f"; it ran with {before} torch threads, this run would use {tags['torch_threads']}" if before and before != tags["torch_threads"] else ""
         print(
             f"skipped: config_hash {tags['config_hash']} already has FINISHED run {previous.info.run_id} "
-            f"(force=true reruns it); view it: {where_to_view(uri, experiment_id, previous.info.run_id)}",
+            f"(force=true reruns it{threads}); view it: {where_to_view(uri, experiment_id, previous.info.run_id)}",
             flush=True,
         )
         return previous.data.metrics

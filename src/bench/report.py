@@ -48,6 +48,7 @@ class Selection:
     runs: pd.DataFrame
     parent_id: str | None = None
     command: str | None = None
+    rebuilt_by: str = ""  # the bench.report command that wrote the report
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,13 +56,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("target", help="sweep id, preset name (its latest sweep) or MLflow experiment name (all its runs)")
     parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"), help="default: %(default)s")
     parser.add_argument("--out", default="reports", help="folder that gets the report's folder (default: %(default)s)")
+    parser.add_argument("--require-clean", action="store_true", help="refuse unless every run comes from one commit with no uncommitted code or config (how the committed reports are made)")
     args = parser.parse_args(argv)
     database = args.tracking_uri.removeprefix("sqlite:///")
     if args.tracking_uri.startswith("sqlite:///") and not Path(database).is_file():  # MLflow would create an empty one
         print(f"error: --tracking-uri={args.tracking_uri}: no MLflow database at {Path(database).resolve()}", file=sys.stderr)
         return 2
     try:
-        folder = write_report(args.tracking_uri, args.target, args.out)
+        folder = write_report(args.tracking_uri, args.target, args.out, require_clean=args.require_clean)
     except LookupError as error:
         print(f"error: {error.args[0]}", file=sys.stderr)
         return 2
@@ -69,12 +71,19 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def write_report(uri: str, target: str, reports_dir: str | Path = "reports") -> Path:
-    """Write the report of `target` to reports_dir/target/ (and to its parent run); returns the folder."""
+def write_report(uri: str, target: str, reports_dir: str | Path = "reports", require_clean: bool = False) -> Path:
+    """Write the report of `target` to reports_dir/target/ (and to its parent run); returns the folder.
+    With `require_clean`, raise LookupError unless all runs come from one clean commit."""
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(tracking_uri=uri)
     selection = select_runs(client, uri, target)
+    clean, code = code_state(selection.runs)
+    if require_clean and not clean:
+        raise LookupError(f"{target}: not a reference report: {code}; rerun the runs from one clean commit (git stash or commit first), or leave out --require-clean")
+    from bench.tracking import redact  # lazily: bench.tracking imports lightning
+
+    selection.rebuilt_by = f"python -m bench.report {target} --tracking-uri {portable(redact(uri))}" + (" --require-clean" if require_clean else "")
     folder = Path(reports_dir) / re.sub(r"[^\w.-]", "_", target)
     folder.mkdir(parents=True, exist_ok=True)
     blocks, table = build(client, selection, folder)
@@ -117,7 +126,8 @@ def sweep_runs(client, experiment_ids: list[str], sweep_id: str) -> pd.DataFrame
     own = search(client, experiment_ids, f"tags.sweep_id = '{sweep_id}'")
     if own.empty:  # no such sweep (a preset's name is part of its sweeps' ids: never match by LIKE alone)
         return own
-    reused = search(client, experiment_ids, f"tags.{REUSED_IN_TAG} LIKE '%{sweep_id}%'")
+    reused = search(client, experiment_ids, f"tags.{REUSED_IN_TAG} LIKE '%{sweep_id}%'")  # then whole ids only:
+    reused = reused[[sweep_id in ids.split(",") for ids in column(reused, f"tags.{REUSED_IN_TAG}")]] if len(reused) else reused
     return pd.concat([own, reused], ignore_index=True).drop_duplicates("run_id") if len(reused) else own
 
 
@@ -162,7 +172,7 @@ def settings_of(runs: pd.DataFrame) -> pd.DataFrame:
     params = runs.filter(like="params.", axis=1).rename(columns=lambda column: column.removeprefix("params.")).fillna("")
     keep = [
         key for key in params
-        if key.split(".")[0] not in (*UNHASHED_KEYS, "deviation") and not (params[key] == params["seed"]).all()
+        if key != "seed" and key.split(".")[0] not in (*UNHASHED_KEYS, "deviation") and not (key.endswith(".seed") and (params[key] == params["seed"]).all())
     ]  # fmt: skip
     settings = params[keep].copy()
     settings.insert(0, "data", column(runs, "tags.data"))
@@ -303,12 +313,14 @@ def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, f
     from bench.tracking import redact  # lazily: bench.tracking imports lightning
 
     lines = [f"Command: `{selection.command}`"] if selection.command else []
+    lines += [f"Report: `{selection.rebuilt_by}`"] if selection.rebuilt_by else []
     where = f"MLflow: `mlflow ui --backend-store-uri {portable(redact(selection.uri))}`"  # a report gets committed: no credentials
     lines.append(where + (f", parent run `{selection.parent_id}`" if selection.parent_id else ""))
     lines.append(f"Runs: {len(runs)} ({len(finished)} finished, {len(failed)} failed or unfinished)")
-    shas = sorted(set(column(runs, "tags.git_sha")) - {""})
-    if shas:
-        lines.append(f"Code: `{'`, `'.join(shas)}`" + (" (**runs come from different code versions**)" if len(shas) > 1 else ""))
+    lines.append(f"Code: {code_state(runs)[1]}")
+    threads = sorted(set(column(runs, "tags.torch_threads")) - {""}, key=int)
+    if threads:
+        lines.append(f"Torch threads per run: {', '.join(threads)} (another count sums in another order: results differ in the 4th digit)")
     checkpoints = column(finished, "tags.evaluated_checkpoint")
     best = int(checkpoints.str.startswith("best.ckpt").sum())
     lines.append(f"Evaluated: the checkpoint with the lowest val/loss (`best.ckpt`) in {best} of {len(finished)} finished runs (tag `evaluated_checkpoint`; copy-last has none)")
@@ -317,6 +329,19 @@ def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, f
         lines.append(f"Closed loop (`eval.closed_loop`, the PredNet family's `rollout/`): {', '.join(modes)}")
     lines.append(f"Written: {time.strftime('%Y-%m-%d %H:%M')}")
     return lines
+
+
+def code_state(runs: pd.DataFrame) -> tuple[bool, str]:
+    """(whether all runs come from one clean commit, that in words for the report's header)."""
+    shas = sorted(set(column(runs, "tags.git_sha")))
+    if shas == [""] or not shas:
+        return False, "**unknown** (the runs carry no git_sha)"
+    listed = "`, `".join(sha or "unknown" for sha in shas)
+    if len(shas) > 1:
+        return False, f"**MIXED**: the runs come from {len(shas)} code versions (`{listed}`)"
+    if shas[0].endswith("-dirty") or shas[0] == "unknown":
+        return False, f"**DIRTY**: `{listed}` had uncommitted changes to code or config"
+    return True, f"one clean commit, `{shas[0]}`, for all {len(runs)} runs"
 
 
 def portable(uri: str) -> str:
@@ -355,6 +380,8 @@ def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: 
         setting = {key: settings.loc[mine, key].iloc[0] for key in keys}
         failed = int(mine.sum()) - len(done)
         row = {"configuration": label, **setting, "n": len(done), "failed": failed}
+        ordered = runs[mine].sort_values("params.seed", key=natural)  # which runs, from which code
+        row |= {"git_sha": " ".join(sorted(set(column(ordered, "tags.git_sha")))), "config_hash": " ".join(column(ordered, "tags.config_hash")), "run_id": " ".join(ordered.run_id)}
         text = {**(setting or {"configuration": label}), "n": f"{len(done)}" + (f" (+{failed} failed)" if failed else "")}
         for metric in TABLE_METRICS:
             mean, half, _ = mean_ci(done.get(f"metrics.{metric}", pd.Series(dtype=float)))
