@@ -78,7 +78,7 @@ def test_the_run_page_shows_the_run_its_source_and_its_datasets(browser, ui):
     page.get_by_text(f"minimal ({run.inputs.dataset_inputs[0].dataset.digest})").wait_for(timeout=30_000)
     page.get_by_text("__main__.py").first.wait_for()  # mlflow.source.name
     page.get_by_text(run.data.tags["mlflow.source.git.commit"][:7]).first.wait_for()
-    assert page.get_by_text("test/mse", exact=True).count() >= 1
+    page.get_by_text("test/mse", exact=True).first.wait_for(timeout=30_000)
 
 
 def test_the_run_charts_its_per_step_curve(browser, ui):
@@ -89,7 +89,7 @@ def test_the_run_charts_its_per_step_curve(browser, ui):
     search.wait_for(timeout=60_000)
     search.fill("test/mse_t")
     page.get_by_text(f"{run.info.run_name} (test/mse_t)").wait_for(timeout=30_000)  # the line chart's legend
-    assert page.get_by_text("Step", exact=True).count() >= 1  # over steps t, not one bar
+    page.get_by_text("Step", exact=True).first.wait_for(timeout=30_000)  # the x axis: over steps t, not one bar
 
 
 def test_the_runs_view_lists_the_run_as_model_training(browser, ui):

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from data import cache, linetracer
+from data.datamodule import SPLITS
 from data.linetracer import LineTracerDataModule
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,7 +73,7 @@ def test_windows_cut_episodes_in_time_order(generated):
     assert torch.equal(data["actions"][1], episodes["actions"][0, stride : stride + seq_len])
 
 
-def test_counterfactual_frames_follow_another_action(generated):
+def test_counterfactual_frames_follow_another_action(generated, tmp_path, monkeypatch):
     data = generated.splits["test"]
     shift = data["cf_actions"] - data["actions"][:, -2]
     assert (shift.abs().sum(dim=1) > 0.2).all(), "the counterfactual action is clearly different"
@@ -80,6 +81,15 @@ def test_counterfactual_frames_follow_another_action(generated):
     assert torch.allclose(shift[inside, 0], -shift[inside, 1]), "it changes the turn, not the speed"
     change = (data["cf_frames"] - data["frames"][:, -1]).abs().mean(dim=(1, 2, 3))
     assert (change > 0).all() and change.mean() > 0.005
+    # The same probe given the factual a_{T-2} in place of the counterfactual one replays x_{T-1}
+    # bit for bit, and the probes leave the factual episodes as they were.
+    monkeypatch.setattr(linetracer, "counterfactual", lambda action, shift, rng: action)
+    factual = tiny(tmp_path)
+    factual.setup()
+    replay = factual.splits["test"]
+    assert torch.equal(replay["frames"], data["frames"]) and torch.equal(replay["actions"], data["actions"])
+    assert torch.equal(replay["cf_actions"], replay["actions"][:, -2])
+    assert torch.equal(replay["cf_frames"], replay["frames"][:, -1]), "probing with a_{T-2} does not give x_{T-1}"
 
 
 def test_probe_with_the_factual_action_replays_it_exactly():
@@ -105,8 +115,19 @@ def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
 
 
 def test_splits_use_different_tracks(generated):
-    firsts = {split: generated.episode_data[split]["frames"][0] for split in ("train", "val", "test")}
-    assert not torch.equal(firsts["train"], firsts["val"]) and not torch.equal(firsts["val"], firsts["test"])
+    # Episodes are seeded from (split seed, index): the splits' seeds, as their cache entries record them, differ.
+    manifests = [json.loads(path.read_text())["settings"] for path in Path(generated.cache_dir).glob("*.json")]
+    seeds = {manifest["split"]: manifest["seed"] for manifest in manifests}
+    assert len(manifests) == 3 and sorted(seeds) == sorted(SPLITS) and len(set(seeds.values())) == 3, seeds
+    # No window (frames and actions together) and no whole episode of one split occurs in another.
+    for left in SPLITS:
+        for right in SPLITS:
+            if left == right:
+                continue
+            for key, data in (("window", generated.splits), ("episode", generated.episode_data)):
+                others = {f.numpy().tobytes() + a.numpy().tobytes() for f, a in zip(data[right]["frames"], data[right]["actions"])}
+                for index, (f, a) in enumerate(zip(data[left]["frames"], data[left]["actions"])):
+                    assert f.numpy().tobytes() + a.numpy().tobytes() not in others, f"{left} {key} {index} is also in {right}"
 
 
 def test_second_setup_loads_the_cache(tmp_path, monkeypatch):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from data.datamodule import SPLITS
 from data.minimal import MinimalDataModule
 
 
@@ -56,11 +57,33 @@ def test_policies():
     assert 0.4 < random.mean() < 0.6  # both actions, i.i.d.
 
 
+def sequences(data: dict[str, torch.Tensor]) -> list[bytes]:
+    """Each sequence's frames and actions together, as bytes: one entry per row."""
+    return [f.numpy().tobytes() + a.numpy().tobytes() for f, a in zip(data["frames"], data["actions"])]
+
+
+def shared(left: dict[str, torch.Tensor], right: dict[str, torch.Tensor]) -> float:
+    """Fraction of `left`'s sequences (frames and actions together) that also occur in `right`."""
+    others = set(sequences(right))
+    return float(np.mean([row in others for row in sequences(left)]))
+
+
 def test_seeded_and_splits_disjoint():
-    first, again, other = world(), world(), world(seed=1)
-    assert torch.equal(first.splits["test"]["frames"], again.splits["test"]["frames"])
+    even = {"train": 64, "val": 64, "test": 64}  # equal sizes: splits drawn from one seed would be copies
+    first, again, other = world(num_sequences=even), world(num_sequences=even), world(num_sequences=even, seed=1)
+    for split in SPLITS:  # the same seed gives every split again, every key and row bit for bit
+        assert first.splits[split].keys() == again.splits[split].keys()
+        for key in first.splits[split]:
+            assert torch.equal(first.splits[split][key], again.splits[split][key]), (split, key)
     assert first.data_hash == again.data_hash != other.data_hash
-    assert not torch.equal(first.splits["train"]["actions"][:16], first.splits["test"]["actions"][:16])
+    assert world().data_hash == world().data_hash != world(seed=1).data_hash
+    # By chance a sequence (one of 8 * 12 starts times 2**10 action rows, a_{T-1} included) is among
+    # 64 others with probability 64 / 98304 < 0.1%; a split drawn from another's seed shares 100%.
+    for left in SPLITS:
+        for right in SPLITS:
+            if left != right:
+                assert shared(first.splits[left], first.splits[right]) < 0.05, (left, right)
+            assert shared(other.splits[left], first.splits[right]) < 0.05, ("seed 1", left, "seed 0", right)
 
 
 def test_example_sequences_pass_through_the_centre():

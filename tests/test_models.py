@@ -87,6 +87,27 @@ def test_closed_loop_ignores_frames_after_the_context(name, mode):
     torch.testing.assert_close(model(changed, actions, extrap_start=context), reference, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize(
+    "name, mode", [("prednet", "lotter"), ("prednet", "zero_error"), ("afa", "lotter"), ("afa", "zero_error"), ("concat", "lotter"),
+                   ("convlstm", None), ("copylast", None)],
+)  # fmt: skip
+def test_closed_loop_uses_the_last_context_frame(name, mode):
+    """The other side of the test above: x_{context-1} is a true frame the closed loop is given, so
+    changing it changes every prediction from x̂_context on (a loop that starts a step early, and
+    so never reads x_{context-1}, fails here), and none before it (x̂_t never sees x_t)."""
+    torch.manual_seed(0)
+    model = make(name, **({"closed_loop": mode} if mode else {}))
+    frames, actions = inputs()
+    context = 2
+    reference = model(frames, actions, extrap_start=context)
+    changed = frames.clone()
+    changed[:, context - 1] = 1.0 - frames[:, context - 1]
+    predictions = model(changed, actions, extrap_start=context)
+    torch.testing.assert_close(predictions[:, :context], reference[:, :context], rtol=0, atol=0)
+    unchanged = [t for t in range(context, T) if torch.equal(predictions[:, t], reference[:, t])]
+    assert not unchanged, f"x_{context - 1} was changed, yet the closed-loop predictions at t = {unchanged} are not"
+
+
 @pytest.mark.parametrize("mode, fed", [("lotter", -1), ("zero_error", 0)])
 def test_closed_loop_modes_feed_the_prediction_they_name(mode, fed):
     """lotter (coxlab/prednet): x̂_{t-1} is treated as the actual x_t; zero_error: x̂_t is. Feeding
@@ -208,6 +229,84 @@ def test_afa_units_have_separate_states():
     assert not torch.equal(first_c[:, 0], perturbed_c[:, 0])
     torch.testing.assert_close(first_c[:, 1:], perturbed_c[:, 1:], rtol=0, atol=0)
     assert not torch.equal(first_c[:, 1], first_c[:, 2])  # and the units differ from each other
+
+
+def test_prednet_step_follows_the_equations():
+    """Two steps of a one-layer PredNet (1 channel, 4 x 4 frames, R = 2, 3 x 3 kernels) with hand-set
+    weights against the equations written out here with plain torch ops (coxlab/prednet):
+
+        gates = Conv([E^{t-1}; R^{t-1}])           i, f, o = hard_sigmoid, g = tanh
+        c^t = f c^{t-1} + i g,   R^t = o tanh(c^t)
+        Â^t = min(ReLU(Conv(R^t)), pixel_max),     E^t = [ReLU(x_t - Â^t); ReLU(Â^t - x_t)]
+
+    with zero initial E, R, c. Every kernel is constant over its 3 x 3 taps (one value per output
+    and input channel), so a convolution is a weighted sum of 3 x 3 box sums under zero padding,
+    which are 4, 6 or 9 pixels wide at a corner, an edge or inside the frame. The weights are set in
+    the fused layout of `PredNet.cells`: output channel gate * R + r, gates in the order i, f, o, g;
+    input channels E+, E-, R_0, R_1."""
+    pixel_max = 1.0
+    model = PredNet(stack_sizes=[1], r_stack_sizes=[2], height=4, width=4, pixel_max=pixel_max)
+    # W[gate, r, input channel], gates i, f, o, g; inputs E+, E-, R_0, R_1
+    W = torch.tensor(
+        [
+            [[0.3, -0.2, 0.1, 0.4], [-0.1, 0.2, 0.3, -0.3]],  # i
+            [[0.2, 0.1, -0.2, 0.1], [0.1, -0.3, 0.2, 0.2]],  # f
+            [[-0.2, 0.3, 0.1, -0.1], [0.2, 0.1, -0.1, 0.3]],  # o
+            [[0.4, -0.4, 0.2, 0.1], [-0.3, 0.5, -0.2, 0.2]],  # g
+        ]
+    )
+    b = torch.tensor([[1.0, 0.5], [0.5, -0.5], [1.5, 1.0], [2.0, -1.0]])  # b[gate, r]
+    Wa, ba = torch.tensor([0.5, -0.2]), -1.5  # Â = Wa_0 * box(R_0) + Wa_1 * box(R_1) + ba
+    with torch.no_grad():
+        model.cells[0].weight.copy_(W.reshape(8, 4)[:, :, None, None].expand(8, 4, 3, 3))
+        model.cells[0].bias.copy_(b.reshape(8))
+        model.ahat_convs[0].weight.copy_(Wa.reshape(1, 2, 1, 1).expand(1, 2, 3, 3))
+        model.ahat_convs[0].bias.fill_(ba)
+    frames = torch.tensor(
+        [
+            [[0.0, 0.2, 0.9, 0.0], [0.5, 1.0, 0.0, 0.3], [0.0, 0.0, 0.7, 0.1], [0.4, 0.0, 0.0, 0.6]],
+            [[0.1, 0.0, 0.0, 0.8], [0.0, 0.6, 1.0, 0.0], [0.3, 0.0, 0.0, 0.2], [0.0, 0.9, 0.4, 0.0]],
+        ]
+    )  # x_0, x_1: [T, H, W]
+
+    def box(x):  # [H, W] -> the 3 x 3 neighbourhood sum, zero outside the frame
+        padded = torch.zeros(6, 6)
+        padded[1:5, 1:5] = x
+        return sum(padded[i : i + 4, j : j + 4] for i in range(3) for j in range(3))
+
+    def hard_sigmoid(x):  # Keras: clip(0.2 x + 0.5, 0, 1)
+        return torch.clamp(0.2 * x + 0.5, 0.0, 1.0)
+
+    E, R, c = [torch.zeros(4, 4)] * 2, [torch.zeros(4, 4)] * 2, [torch.zeros(4, 4)] * 2
+    expected, pre_activations = [], []
+    for t in range(2):
+        inputs = E + R  # the cell reads E^{t-1} and R^{t-1}
+        gates = [[sum(W[k, r, n] * box(inputs[n]) for n in range(4)) + b[k, r] for r in range(2)] for k in range(4)]
+        i, f, o = ([hard_sigmoid(gates[k][r]) for r in range(2)] for k in range(3))
+        g = [torch.tanh(gates[3][r]) for r in range(2)]
+        c = [f[r] * c[r] + i[r] * g[r] for r in range(2)]
+        R = [o[r] * torch.tanh(c[r]) for r in range(2)]
+        pre = Wa[0] * box(R[0]) + Wa[1] * box(R[1]) + ba
+        A_hat = torch.clamp(torch.relu(pre), max=pixel_max)
+        E = [torch.relu(frames[t] - A_hat), torch.relu(A_hat - frames[t])]
+        expected.append({"prediction": A_hat, "R": torch.stack(R), "c": torch.stack(c), "E": torch.stack(E)})
+        pre_activations.append(pre)
+    pre = torch.stack(pre_activations)
+    assert (pre < 0).any() and (pre > pixel_max).any() and ((pre > 0) & (pre < pixel_max)).any()  # ReLU, clip and neither all met
+    assert (expected[1]["E"][0] > 0).any() and (expected[1]["E"][1] > 0).any()  # both halves of E^1 are used
+
+    state = model.initial_state(1, 4, 4, frames)
+    no_action = torch.zeros(1, 0)
+    for t in range(2):
+        prediction, state, errors = model.step(frames[t][None, None], no_action, state)
+        want = expected[t]
+        torch.testing.assert_close(prediction, want["prediction"][None, None], msg=lambda m: f"x̂_{t}: {m}")
+        torch.testing.assert_close(state["R"][0], want["R"][None], msg=lambda m: f"R^{t}: {m}")
+        torch.testing.assert_close(state["c"][0], want["c"][None, None], msg=lambda m: f"c^{t}: {m}")
+        torch.testing.assert_close(state["E"][0], want["E"][None], msg=lambda m: f"E^{t}: {m}")
+        torch.testing.assert_close(errors[0], want["E"].pow(2).mean()[None], msg=lambda m: f"layer error at t={t}: {m}")
+    predictions = model(frames[None, :, None], torch.zeros(1, 2, 0))  # the same through forward()
+    torch.testing.assert_close(predictions[0, :, 0], torch.stack([want["prediction"] for want in expected]))
 
 
 @pytest.mark.parametrize(
