@@ -19,24 +19,22 @@ find_pg_bin() {
     return 1
 }
 
-if ! pg_bin=$(find_pg_bin); then
-    echo "services: PostgreSQL not found; installing Debian's postgresql package" >&2
-    sudo=""
+install_debian() {  # install_debian PACKAGE: from Debian's archive, as root or through sudo
+    local sudo=""
     if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
-    export DEBIAN_FRONTEND=noninteractive
-    $sudo apt-get update -qq
+    echo "services: installing Debian's $1 package" >&2
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "$1" >&2
+}
+
+if ! pg_bin=$(find_pg_bin); then
     # The package's default cluster (port 5432), if it starts, is not used: the test makes its own.
-    $sudo apt-get install -y -qq --no-install-recommends postgresql >&2
+    install_debian postgresql
     pg_bin=$(find_pg_bin) || { echo "services: postgresql installed but initdb/pg_ctl not found" >&2; exit 1; }
 fi
 # Chromium for tests/test_browser.py (MLflow's UI and the reports in a real browser), from Debian.
 if [ ! -x "${BENCH_CHROMIUM:-/usr/bin/chromium}" ]; then
-    echo "services: Chromium not found; installing Debian's chromium package" >&2
-    sudo=""
-    if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
-    export DEBIAN_FRONTEND=noninteractive
-    $sudo apt-get update -qq
-    $sudo apt-get install -y -qq --no-install-recommends chromium >&2
+    install_debian chromium
 fi
 # As root the test runs PostgreSQL as BENCH_PG_USER (default nobody), which refuses to run as root.
 if [ "$(id -u)" = 0 ] && ! id "${BENCH_PG_USER:-nobody}" >/dev/null 2>&1; then

@@ -72,34 +72,32 @@ def test_action_conditioned_models_use_the_previous_action(name):
     assert (changed[:, 3] - reference[:, 3]).abs().max() > 0
 
 
-@pytest.mark.parametrize(
-    "name, mode", [("prednet", "lotter"), ("prednet", "zero_error"), ("afa", "lotter"), ("afa", "zero_error"), ("concat", "lotter"),
-                   ("convlstm", None), ("copylast", None)],
-)  # fmt: skip
-def test_closed_loop_ignores_frames_after_the_context(name, mode):
+# Every closed loop a model has: the PredNet family's two modes, the others' one.
+CLOSED_LOOP_CASES = [("prednet", "lotter"), ("prednet", "zero_error"), ("afa", "lotter"), ("afa", "zero_error"), ("concat", "lotter"), ("convlstm", None), ("copylast", None)]
+
+
+def closed_loop_case(name, mode):
+    """(model, frames, actions, context, its closed-loop predictions) for one case."""
     torch.manual_seed(0)
     model = make(name, **({"closed_loop": mode} if mode else {}))
     frames, actions = inputs()
-    context = 2
-    reference = model(frames, actions, extrap_start=context)
+    return model, frames, actions, 2, model(frames, actions, extrap_start=2)
+
+
+@pytest.mark.parametrize("name, mode", CLOSED_LOOP_CASES)
+def test_closed_loop_ignores_frames_after_the_context(name, mode):
+    model, frames, actions, context, reference = closed_loop_case(name, mode)
     changed = frames.clone()
     changed[:, context:] = torch.rand_like(frames[:, context:])
     torch.testing.assert_close(model(changed, actions, extrap_start=context), reference, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize(
-    "name, mode", [("prednet", "lotter"), ("prednet", "zero_error"), ("afa", "lotter"), ("afa", "zero_error"), ("concat", "lotter"),
-                   ("convlstm", None), ("copylast", None)],
-)  # fmt: skip
+@pytest.mark.parametrize("name, mode", CLOSED_LOOP_CASES)
 def test_closed_loop_uses_the_last_context_frame(name, mode):
     """The other side of the test above: x_{context-1} is a true frame the closed loop is given, so
     changing it changes every prediction from x̂_context on (a loop that starts a step early, and
     so never reads x_{context-1}, fails here), and none before it (x̂_t never sees x_t)."""
-    torch.manual_seed(0)
-    model = make(name, **({"closed_loop": mode} if mode else {}))
-    frames, actions = inputs()
-    context = 2
-    reference = model(frames, actions, extrap_start=context)
+    model, frames, actions, context, reference = closed_loop_case(name, mode)
     changed = frames.clone()
     changed[:, context - 1] = 1.0 - frames[:, context - 1]
     predictions = model(changed, actions, extrap_start=context)
