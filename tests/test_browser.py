@@ -3,6 +3,7 @@ committed reports' HTML, in headless Chromium (Debian's package) driven by Playw
 
 Needs /usr/bin/chromium (or BENCH_CHROMIUM) and the playwright package (`.[test]`); .ci/run installs
 Chromium. Without them the tests are skipped with the reason, unless BENCH_REQUIRE_SERVICES=1.
+BENCH_SCREENSHOTS=DIR saves each page the UI tests looked at (docs/ui/ was made so).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from bench.tracking import ui_url
 from conftest import QUICK, run_cli
 from test_server import free_port, unavailable
 
+SHOTS = os.environ.get("BENCH_SCREENSHOTS")  # a folder: each UI test also saves its page there as PNG
 REPORTS = sorted((Path(__file__).resolve().parents[1] / "reports").glob("*/report.html"))
 # As the machine's notes say: without the background-networking flags Chromium keeps dialling out.
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -70,6 +72,12 @@ def ui(tmp_path_factory):
         process.wait(timeout=30)
 
 
+def shot(page, name: str) -> None:
+    if SHOTS:
+        Path(SHOTS).mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(Path(SHOTS) / f"{name}.png"))
+
+
 def test_the_run_page_shows_the_run_its_source_and_its_datasets(browser, ui):
     url, run = ui
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
@@ -79,6 +87,7 @@ def test_the_run_page_shows_the_run_its_source_and_its_datasets(browser, ui):
     page.get_by_text("__main__.py").first.wait_for()  # mlflow.source.name
     page.get_by_text(run.data.tags["mlflow.source.git.commit"][:7]).first.wait_for()
     page.get_by_text("test/mse", exact=True).first.wait_for(timeout=30_000)
+    shot(page, "run")
 
 
 def test_the_run_charts_its_per_step_curve(browser, ui):
@@ -90,6 +99,7 @@ def test_the_run_charts_its_per_step_curve(browser, ui):
     search.fill("test/mse_t")
     page.get_by_text(f"{run.info.run_name} (test/mse_t)").wait_for(timeout=30_000)  # the line chart's legend
     page.get_by_text("Step", exact=True).first.wait_for(timeout=30_000)  # the x axis: over steps t, not one bar
+    shot(page, "run-charts")
 
 
 def test_the_runs_view_lists_the_run_as_model_training(browser, ui):
@@ -99,6 +109,11 @@ def test_the_runs_view_lists_the_run_as_model_training(browser, ui):
     page.get_by_text(run.info.run_name, exact=True).wait_for(timeout=60_000)
     page.get_by_text("minimal (", exact=False).first.wait_for(timeout=30_000)  # the Dataset column
     assert page.get_by_text("Send your first trace").count() == 0  # not the GenAI onboarding page
+    shot(page, "runs")
+    if SHOTS:  # for the record: the bare experiment address opens the browser's last workflow (GenAI by default)
+        page.goto(f"{url}/#/experiments/{run.info.experiment_id}")
+        page.wait_for_timeout(5000)
+        shot(page, "experiment-without-the-link")
 
 
 @pytest.mark.parametrize("report", REPORTS, ids=[path.parent.name for path in REPORTS])

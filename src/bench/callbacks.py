@@ -47,6 +47,6 @@ class EpochLines(L.Callback):
 
     def on_train_epoch_end(self, trainer, module):  # Lightning calls it after the epoch's validation
         figures = "  ".join(f"{name} {float(value):.6g}" for name, value in trainer.progress_bar_metrics.items())
-        epochs = trainer.max_epochs if trainer.max_epochs and trainer.max_epochs > 0 else "?"
+        epochs = f"/{trainer.max_epochs}" if trainer.max_epochs and trainer.max_epochs > 0 else ""  # none: max_steps ends it
         steps, seconds = trainer.estimated_stepping_batches, time.perf_counter() - self._start
-        log.info("epoch %d/%s  step %d/%d  %s  (%.1f s)", trainer.current_epoch + 1, epochs, trainer.global_step, steps, figures, seconds)
+        log.info("epoch %d%s  step %d/%d  %s  (%.1f s)", trainer.current_epoch + 1, epochs, trainer.global_step, steps, figures, seconds)
