@@ -110,6 +110,9 @@ def test_the_runs_view_lists_the_run_as_model_training(browser, ui):
     page.get_by_text("minimal (", exact=False).first.wait_for(timeout=30_000)  # the Dataset column
     assert page.get_by_text("Send your first trace").count() == 0  # not the GenAI onboarding page
     shot(page, "runs")
+    page.goto(ui_url(url, run.info.experiment_id).replace("/runs?", "/models?"))  # the logged model, from its run
+    page.get_by_text(run.info.run_name, exact=True).wait_for(timeout=60_000)
+    shot(page, "models")
     if SHOTS:  # for the record: the bare experiment address opens the browser's last workflow (GenAI by default)
         page.goto(f"{url}/#/experiments/{run.info.experiment_id}")
         page.wait_for_timeout(5000)

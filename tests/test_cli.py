@@ -62,6 +62,7 @@ def test_afa_run_logs_everything(workdir):
     assert len({d.digest for d in inputs.values()}) == 3 and json.loads(inputs["test"].profile)["sequences"] == 64
     (model,) = run.outputs.model_outputs
     mlflow.set_tracking_uri(f"sqlite:///{workdir / 'mlflow.db'}")
+    assert client.get_logged_model(model.model_id).experiment_id == run.info.experiment_id  # the UI lists it under the run's experiment
     info = mlflow.models.get_model_info(f"models:/{model.model_id}")
     assert info.metadata["config"]["model"]["num_gu"] == 2 and info.signature.inputs.input_names() == ["frames", "actions"]
     loaded = mlflow.pytorch.load_model(f"models:/{model.model_id}")

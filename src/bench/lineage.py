@@ -59,6 +59,8 @@ def log_model(uri: str, run_id: str, model: torch.nn.Module, datamodule, config:
     The model is pickled with MLflow's PyTorch flavour: loading it needs torch and this project's
     `models` package (metadata `class` names it, `config` holds the run's resolved config)."""
     mlflow.set_tracking_uri(uri)  # MLflow's model logging reads the process's tracking URI
+    # and creates the model in the process's active experiment (else "Default"), not the run's
+    mlflow.set_experiment(experiment_id=RetryingClient(uri).get_run(run_id).info.experiment_id)
     metadata = {"config": config, "class": f"{type(model).__module__}.{type(model).__qualname__}", "git_sha": tags.get("git_sha", "")}
     info = retry_locked(
         lambda: mlflow.pytorch.log_model(
