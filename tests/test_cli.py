@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 
 import mlflow
@@ -71,6 +73,15 @@ def test_afa_run_logs_everything(workdir):
     for key, value in loaded.state_dict().items():  # the logged weights are the evaluated ones
         assert torch.equal(value, best[f"model.{key}"]), key
     assert f"/#/experiments/{run.info.experiment_id}/runs/{run.info.run_id}?workflowType=machine_learning" in result.stdout
+
+    # The logged model on another draw of its world, as a new run pointing at this one.
+    again = subprocess.run([sys.executable, "-m", "bench.evaluate", run.info.run_id, "data.seed=7"], cwd=workdir, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    (evaluated,) = client.search_runs([run.info.experiment_id], f"tags.evaluates_run = '{run.info.run_id}'")
+    assert evaluated.data.params["data.seed"] == "7" and evaluated.data.tags["data_hash"] != tags["data_hash"]
+    assert "config_hash" not in evaluated.data.tags and evaluated.data.metrics["test/mse"] > 0
+    refused = subprocess.run([sys.executable, "-m", "bench.evaluate", run.info.run_id, "model.num_gu=4"], cwd=workdir, capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and refused.stderr.strip().splitlines()[-1].startswith("error: 'model.num_gu=4': only KEY=VALUE overrides of data.* and eval.*")
 
 
 def test_trainer_arguments_need_no_plus_and_max_steps_ends_with_a_validation(workdir):

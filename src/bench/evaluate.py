@@ -85,7 +85,8 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
         raise
     client.set_terminated(run_id_new, "FINISHED")
     print(f"evaluated {model_uri} of run {run_id} as run {run_id_new}", flush=True)
-    print_results(scalars, {**tags, "config_hash": known.get("config_hash", "?")}, where_to_view(uri, source.info.experiment_id, run_id_new))
+    trained = f"{known.get('config_hash', '?')} (the trained run's)"
+    print_results(scalars, {**tags, "config_hash": trained}, where_to_view(uri, source.info.experiment_id, run_id_new))
     return scalars
 
 
