@@ -27,7 +27,7 @@ from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.task import PredictionTask
 from bench.tracking import (
-    RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, git_sha, log_config, log_results, resolved_config, source_tags, where_to_view,
+    RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, log_config, log_results, resolved_config, source_tags, where_to_view,
 )  # fmt: skip
 from models.prednet import CLOSED_LOOP_MODES
 
@@ -104,7 +104,7 @@ def choice(group: str) -> str:
 
 def run_tags(cfg: DictConfig) -> dict[str, str]:
     """The tags of a run that need no data: what it is, which code, and its sweep (bench.sweep)."""
-    tags = {"model": choice("model"), "data": choice("data"), "seed": str(cfg.seed), "config_hash": config_hash(cfg), "git_sha": git_sha()}
+    tags = {"model": choice("model"), "data": choice("data"), "seed": str(cfg.seed), "config_hash": config_hash(cfg)}
     return tags | source_tags() | sweep.job_tags()
 
 
@@ -219,7 +219,7 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     if resume is None:
         log_config(client, run_id, cfg)
         log_deviations(client, run_id, task.model)
-        lineage.log_datasets(client, run_id, lineage.dataset_inputs(choice("data"), OmegaConf.to_container(cfg.data, resolve=True), datamodule))
+        client.log_inputs(run_id, datasets=lineage.dataset_inputs(choice("data"), OmegaConf.to_container(cfg.data, resolve=True), datamodule))
     throughput = TrainThroughput()
     # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
     checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
@@ -241,8 +241,7 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     scalars.update({"perf/train_seq_per_s": throughput.per_second, "train_time_s": train_seconds})
     log_results(client, run_id, scalars, curves)
     log_artifacts(client, run_id, task.model, datamodule, curves)
-    tags = client.get_run(run_id).data.tags
-    lineage.log_model(cfg.tracking.uri, run_id, task.model, datamodule, resolved_config(cfg), tags)  # after the metrics, which it links
+    lineage.log_model(cfg.tracking.uri, client.get_run(run_id), task.model, datamodule, resolved_config(cfg))  # after the metrics, which it links
     return scalars
 
 

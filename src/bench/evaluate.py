@@ -29,7 +29,7 @@ from bench.app import build, check_settings, log_artifacts, print_results, test
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.task import PredictionTask
-from bench.tracking import RetryingClient, check_uri, git_sha, log_config, log_results, redact, source_tags, where_to_view
+from bench.tracking import RetryingClient, check_uri, log_config, log_results, redact, source_tags, where_to_view
 
 OVERRIDABLE = ("data.", "eval.")
 
@@ -52,7 +52,7 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
         source = client.get_run(run_id)
     except MlflowException:
         raise ConfigError(f"RUN_ID={run_id}: no such run at {redact(uri)}: copy the id from the run's page, or point --tracking-uri at its store") from None
-    model_uri = lineage.logged_model_uri(client, run_id)
+    model_uri = lineage.logged_model_uri(source)
     if model_uri is None:
         raise ConfigError(f"run {run_id} has no logged model (it was trained before bench logged models, or did not finish): retrain it with force=true")
     mlflow.set_tracking_uri(uri)
@@ -70,12 +70,12 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
 
     known = source.data.tags
     tags = {key: known[key] for key in ("model", "data") if key in known} | {"seed": str(cfg.data.get("seed", known.get("seed", "")))}
-    tags |= {"data_hash": datamodule.data_hash, "git_sha": git_sha(), **source_tags(), "evaluates_run": run_id, "evaluated_model": model_uri}
+    tags |= {"data_hash": datamodule.data_hash, **source_tags(), "evaluates_run": run_id, "evaluated_model": model_uri}
     tags |= {"evaluate_overrides": " ".join(overrides)} if overrides else {}
     run_id_new = client.create_run(source.info.experiment_id, run_name=f"eval-{source.info.run_name}", tags=tags).info.run_id
     try:
         log_config(client, run_id_new, cfg)
-        lineage.log_datasets(client, run_id_new, lineage.dataset_inputs(tags.get("data", "data"), OmegaConf.to_container(cfg.data), datamodule, splits=("test",)))
+        client.log_inputs(run_id_new, datasets=lineage.dataset_inputs(tags.get("data", "data"), OmegaConf.to_container(cfg.data), datamodule, splits=("test",)))
         task.eval()
         scalars, curves = test(trainer, task, datamodule)
         log_results(client, run_id_new, scalars, curves)

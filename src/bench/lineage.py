@@ -14,7 +14,7 @@ from mlflow.entities import Dataset, DatasetInput, InputTag
 from mlflow.models import ModelSignature
 from mlflow.types import Schema, TensorSpec
 
-from bench.tracking import RetryingClient, retry_locked
+from bench.tracking import retry_locked
 from data.datamodule import SPLITS, tensors_hash
 
 CONTEXT = {"train": "train", "val": "validation", "test": "test"}  # mlflow.data.context, per split
@@ -24,11 +24,11 @@ MODEL_NAME = "model"
 def dataset_inputs(world: str, settings: dict, datamodule, splits=SPLITS) -> list[DatasetInput]:
     """One dataset input per split: name = the world, digest = the split's content hash (the
     bytes every model of every run with this digest saw), source = the generating settings."""
-    inputs = []
+    inputs, data_hash = [], datamodule.data_hash  # hashes every split: once
     for split in splits:
         tensors = datamodule.splits[split]
         schema = {"mlflow_tensorspec": {key: {"dtype": str(value.dtype).removeprefix("torch."), "shape": list(value.shape)} for key, value in tensors.items()}}
-        profile = {"sequences": len(tensors["frames"]), "seq_len": datamodule.seq_len, "data_hash": datamodule.data_hash}
+        profile = {"sequences": len(tensors["frames"]), "seq_len": datamodule.seq_len, "data_hash": data_hash}
         dataset = Dataset(
             name=world,
             digest=tensors_hash(tensors),
@@ -41,10 +41,6 @@ def dataset_inputs(world: str, settings: dict, datamodule, splits=SPLITS) -> lis
     return inputs
 
 
-def log_datasets(client: RetryingClient, run_id: str, inputs: list[DatasetInput]) -> None:
-    client.log_inputs(run_id, datasets=inputs)
-
-
 def signature(datamodule) -> ModelSignature:
     """frames [B, T, C, H, W] and actions [B, T, A] in, predictions like frames out (float32)."""
     frames = (-1, -1, datamodule.channels, datamodule.height, datamodule.width)
@@ -53,20 +49,21 @@ def signature(datamodule) -> ModelSignature:
     return ModelSignature(inputs=inputs, outputs=Schema([TensorSpec(float32, frames, "predictions")]))
 
 
-def log_model(uri: str, run_id: str, model: torch.nn.Module, datamodule, config: dict, tags: dict[str, str]) -> str:
-    """Log `model` (the weights the test split saw) to run `run_id`; returns its models:/ URI.
+def log_model(uri: str, run, model: torch.nn.Module, datamodule, config: dict) -> str:
+    """Log `model` (the weights the test split saw) to MLflow run `run`; returns its models:/ URI.
 
     The model is pickled with MLflow's PyTorch flavour: loading it needs torch and this project's
     `models` package (metadata `class` names it, `config` holds the run's resolved config)."""
     mlflow.set_tracking_uri(uri)  # MLflow's model logging reads the process's tracking URI
     # and creates the model in the process's active experiment (else "Default"), not the run's
-    mlflow.set_experiment(experiment_id=RetryingClient(uri).get_run(run_id).info.experiment_id)
+    mlflow.set_experiment(experiment_id=run.info.experiment_id)
+    tags = run.data.tags
     metadata = {"config": config, "class": f"{type(model).__module__}.{type(model).__qualname__}", "git_sha": tags.get("git_sha", "")}
     info = retry_locked(
         lambda: mlflow.pytorch.log_model(
             model,
             name=MODEL_NAME,
-            run_id=run_id,
+            run_id=run.info.run_id,
             signature=signature(datamodule),
             serialization_format="pickle",  # the whole module; MLflow 3.18's default, pt2, traces one fixed forward
             metadata=metadata,
@@ -77,8 +74,8 @@ def log_model(uri: str, run_id: str, model: torch.nn.Module, datamodule, config:
     return info.model_uri
 
 
-def logged_model_uri(client: RetryingClient, run_id: str) -> str | None:
-    """The models:/ URI of the last model run `run_id` logged, or None."""
-    outputs = client.get_run(run_id).outputs
+def logged_model_uri(run) -> str | None:
+    """The models:/ URI of the last model MLflow run `run` logged, or None."""
+    outputs = run.outputs
     models = outputs.model_outputs if outputs else []
     return f"models:/{models[-1].model_id}" if models else None

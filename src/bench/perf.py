@@ -352,8 +352,7 @@ def child_harness(args, overrides: list[str]) -> dict:
     ledger.wrap(PredictionTask, "training_step", "train")
     ledger.wrap(bench.app, "flops_per_frame", "test")
     ledger.wrap(bench.app, "log_artifacts", "artifacts")
-    ledger.wrap(bench.tracking, "git_sha", "git")
-    ledger.wrap(bench.app, "git_sha", "git")
+    ledger.wrap(bench.tracking, "git_state", "git")
 
     sys.argv = ["bench", *overrides]
     main_start = time.perf_counter()

@@ -34,7 +34,7 @@ from omegaconf import DictConfig
 from bench import report
 from bench.errors import ConfigError
 from bench.trainer_args import lightning_defaults
-from bench.tracking import RetryingClient, check_uri, ensure_experiment, git_sha, redact, source_tags, ui_url, where_to_view
+from bench.tracking import RetryingClient, check_uri, ensure_experiment, redact, source_tags, ui_url, where_to_view
 
 log = logging.getLogger("bench")
 
@@ -167,8 +167,7 @@ class SweepCallback(Callback):
             "sweep_id": self.sweep_id,
             "sweep_parent": "true",
             "command": redact(shlex.join(["python", "-m", "bench", *sys.argv[1:]])),  # no user:password@ of a URI
-            "git_sha": git_sha(),
-            **source_tags(),
+            **source_tags(),  # git_sha among them
             **({"preset": preset} if preset else {}),
         }
         dirty = ": UNCOMMITTED changes to code or config; every run is tagged git_dirty=true" if tags.get("git_dirty") == "true" else ""

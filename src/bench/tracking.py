@@ -221,17 +221,18 @@ def git_state() -> dict[str, str]:
         return {}
 
 
-def git_sha() -> str:
+def git_sha(state: dict[str, str] | None = None) -> str:
     """HEAD's sha, with "-dirty" if code or config differ from it; "unknown" outside git."""
-    state = git_state()
+    state = git_state() if state is None else state
     return state["sha"] + ("-dirty" if state["dirty"] == "true" else "") if state else "unknown"
 
 
 def source_tags() -> dict[str, str]:
     """MLflow's standard source and git tags, as mlflow.start_run sets them (its git tags need
-    GitPython; these come from git itself), and `git_dirty`."""
+    GitPython; these come from git itself), and the harness's `git_sha` and `git_dirty`."""
     tags = DefaultRunContext().tags()  # mlflow.user, mlflow.source.name, mlflow.source.type
-    state = git_state()
+    state = git_state()  # once: five git calls
+    tags["git_sha"] = git_sha(state)
     if state:
         tags |= {"mlflow.source.git.commit": state["sha"], "mlflow.source.git.branch": state["branch"], "git_dirty": state["dirty"]}
         tags |= {"mlflow.source.git.repoURL": state["url"]} if state["url"] else {}
