@@ -118,3 +118,30 @@ def test_database_is_locked_is_retried_once_at_the_outermost_call(monkeypatch):
     with pytest.raises(ValueError):  # anything else is not retried
         tracking.retry_locked(lambda: calls.append(1) or (_ for _ in ()).throw(ValueError("no")))
     assert len(calls) == 4
+
+
+def test_two_jobs_logging_one_dataset_at_once_both_succeed(tmp_path):
+    """Parallel jobs of a sweep log the same dataset input; MLflow's get-or-create of the dataset
+    row is not atomic, so the job that loses the race gets a UNIQUE violation, which is retried (seen
+    in a submitit sweep: `UNIQUE constraint failed: datasets.experiment_id, datasets.name, ...`)."""
+    from mlflow.entities import Dataset, DatasetInput
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = tracking.RetryingClient(uri)
+    experiment_id = tracking.ensure_experiment(uri, "bench")
+    runs = [client.create_run(experiment_id).info.run_id for _ in range(2)]
+    dataset = DatasetInput(Dataset(name="minimal", digest="abc", source_type="code", source="{}"))
+    client.log_inputs(runs[0], datasets=[dataset])
+    original = client._client.log_inputs
+    lost = []
+
+    def losing_once(run_id, datasets=None, models=None):  # the other job inserted the row a moment ago
+        if not lost:
+            lost.append(run_id)
+            raise RuntimeError("(sqlite3.IntegrityError) UNIQUE constraint failed: datasets.experiment_id, datasets.name, datasets.digest")
+        return original(run_id, datasets=datasets, models=models)
+
+    client._client.log_inputs = losing_once
+    client.log_inputs(runs[1], datasets=[dataset])
+    assert lost == [runs[1]]
+    assert [i.dataset.digest for i in client.get_run(runs[1]).inputs.dataset_inputs] == ["abc"]

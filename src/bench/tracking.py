@@ -36,6 +36,9 @@ from bench.trainer_args import lightning_defaults
 # "database is locked" (Python's default is 5 s); retry_locked then retries the whole call.
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 LOCKED = ("database is locked", "database table is locked")
+# A parallel writer inserted the same row first (two jobs of a sweep logging one dataset input:
+# MLflow's get-or-create is not atomic); SQLite's and PostgreSQL's words. A retry finds the row.
+LOST_RACE = ("UNIQUE constraint failed", "duplicate key value violates unique constraint")
 
 
 @event.listens_for(Engine, "connect")
@@ -98,8 +101,9 @@ _retrying = threading.local()
 
 def retry_locked(call, attempts: int = 10):
     """Run `call`, retrying with jittered exponential backoff (0.1 s doubling, at most 5 s; about
-    half a minute in all) while SQLite says the database is locked. Nested calls (a RetryingClient
-    inside retry_locked) retry only at the outermost level."""
+    half a minute in all) while SQLite says the database is locked or another writer inserted the
+    same row first (LOST_RACE). Nested calls (a RetryingClient inside retry_locked) retry only at
+    the outermost level."""
     if getattr(_retrying, "active", False):
         return call()
     _retrying.active = True
@@ -108,7 +112,7 @@ def retry_locked(call, attempts: int = 10):
             try:
                 return call()
             except Exception as error:  # MLflow wraps SQLAlchemy's OperationalError in MlflowException
-                if not any(text in str(error) for text in LOCKED) or attempt == attempts - 1:
+                if not any(text in str(error) for text in (*LOCKED, *LOST_RACE)) or attempt == attempts - 1:
                     raise
                 time.sleep(min(0.1 * 2**attempt, 5.0) * (0.5 + random.random()))
     finally:
