@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 
 from bench.app import config_dir
@@ -53,3 +54,10 @@ def run_cli(args, cwd: Path, timeout: float = 300, env: dict | None = None) -> s
         timeout=timeout,
         env={**os.environ, **(env or {})},
     )
+
+
+def assert_same(left: dict, right: dict) -> None:
+    """Two dicts of tensors hold the same keys and bit-identical values."""
+    assert left.keys() == right.keys()
+    for key in left:
+        assert torch.equal(left[key], right[key]), key

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from data import cache, linetracer
+from conftest import assert_same
+from data import cache, episodes, linetracer
 from data.datamodule import SPLITS
 from data.linetracer import LineTracerDataModule
 
@@ -33,12 +34,6 @@ def generated(tmp_path_factory) -> LineTracerDataModule:
     module = tiny(tmp_path_factory.mktemp("cache"))
     module.setup()
     return module
-
-
-def assert_same(left: dict[str, torch.Tensor], right: dict[str, torch.Tensor]) -> None:
-    assert left.keys() == right.keys()
-    for key in left:
-        assert torch.equal(left[key], right[key]), key
 
 
 def test_shapes_ranges_and_attributes(generated):
@@ -141,7 +136,7 @@ def test_second_setup_loads_the_cache(tmp_path, monkeypatch):
     def fail(*args, **kwargs):
         raise AssertionError("regenerated although the cache is valid")
 
-    monkeypatch.setattr(linetracer, "run_episodes", fail)
+    monkeypatch.setattr(episodes, "run_episodes", fail)
     second = tiny(tmp_path, workers=2)  # workers does not change the data, so not the cache key
     with warnings.catch_warnings():
         warnings.simplefilter("error", cache.CacheWarning)
@@ -154,7 +149,7 @@ def test_parallel_setups_generate_each_entry_once(tmp_path):
     each split, the other waits for its lock and loads it, without a warning."""
     script = (
         "import logging, sys, warnings; logging.basicConfig(level=logging.INFO, stream=sys.stdout); "
-        "warnings.simplefilter('error'); from tests.test_linetracer import tiny; tiny(sys.argv[1]).setup()"
+        "warnings.simplefilter('error'); sys.path.insert(0, 'tests'); from test_linetracer import tiny; tiny(sys.argv[1]).setup()"
     )
     jobs = [subprocess.Popen([sys.executable, "-c", script, str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
     outputs = [job.communicate(timeout=120) for job in jobs]
@@ -167,7 +162,7 @@ def test_a_changed_setting_or_simulator_misses_the_cache(tmp_path, monkeypatch):
     tiny(tmp_path).setup()
     tiny(tmp_path, noise_std=0.1).setup()
     assert len(list(tmp_path.glob("*.json"))) == 6
-    monkeypatch.setattr(linetracer, "source_hash", lambda: "edited")
+    monkeypatch.setattr(episodes, "source_hash", lambda paths: "edited")
     tiny(tmp_path).setup()
     assert len(list(tmp_path.glob("*.json"))) == 9
 
@@ -243,6 +238,7 @@ def test_unwritable_cache_dir_says_how_to_fix_it(tmp_path):
         tiny(blocker / "cache").setup()
 
 
-def test_data_package_does_not_import_the_harness():
-    code = "import sys, data.linetracer; sys.exit(any(m == 'bench' or m.startswith('bench.') for m in sys.modules))"
+@pytest.mark.parametrize("world", ["linetracer", "push"])
+def test_data_package_does_not_import_the_harness(world):
+    code = f"import sys, data.{world}; sys.exit(any(m == 'bench' or m.startswith('bench.') for m in sys.modules))"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0

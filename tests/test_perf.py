@@ -35,7 +35,8 @@ def test_quick_benchmark_writes_valid_json(tmp_path):
     assert report["seq_len"][0]["gflop_per_step"] < report["seq_len"][1]["gflop_per_step"]
     [memory] = report["memory"]  # measured in a subprocess
     assert 0 < memory["rss_self_gb"] and 0 < memory["rss_children_gb"] < 3  # GB, a tiny training
-    assert report["linetracer"][0]["frames_per_s"] > 0
+    assert [row["world"] for row in report["generation"]] == ["linetracer", "push"]
+    assert all(row["frames_per_s"] > 0 for row in report["generation"])
     assert {target["target"] for target in report["targets"]} == set(perf.TARGETS)
 
     text = (tmp_path / "perf.md").read_text()

@@ -1,6 +1,6 @@
 # Stacked ConvLSTM next-frame predictor (Shi et al. 2015), trained on pixel MSE.
 _target_: models.convlstm.ConvLSTMPredictor
-channels: 1
+channels: ${oc.select:data.channels,1}   # the frame's channels: 1 grey, 3 on data=push
 hidden_sizes: [28, 28]   # 100k parameters, comparable with prednet (95.8k) and afa (97.5k)
 kernel_size: 3
 action: none      # none (action-blind) | concat (tiled action on every layer's input)

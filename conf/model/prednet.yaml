@@ -1,6 +1,6 @@
 # PredNet (Lotter et al. 2016), action-blind. Layer 0 of stack_sizes is the frame's channel count.
 _target_: models.prednet.PredNet
-stack_sizes: [1, 16]
+stack_sizes: ["${oc.select:data.channels,1}", 16]   # layer 0 is the frame: 1 grey channel, 3 on data=push
 r_stack_sizes: [24, 24]   # 95.8k parameters on 8 x 12, about as many as afa with 2 units of 16 (97.5k)
 layer_loss_weights: [1.0, 0.0]   # L_0; [1.0, 0.1] is L_all
 error_power: 2                   # loss = mean of E^p; 1 is Lotter et al., 2 learns sparse frames much faster

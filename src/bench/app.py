@@ -218,7 +218,7 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     logger = RunLogger(tracking_uri=cfg.tracking.uri, run_id=run_id)
     if resume is None:
         log_config(client, run_id, cfg)
-        log_deviations(client, run_id, task.model)
+        log_deviations(client, run_id, task.model, datamodule)
         client.log_inputs(run_id, datasets=lineage.dataset_inputs(choice("data"), OmegaConf.to_container(cfg.data, resolve=True), datamodule))
     throughput = TrainThroughput()
     # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
@@ -262,11 +262,13 @@ def evaluated_checkpoint(checkpoint: ModelCheckpoint, trainer: L.Trainer) -> str
     return f"{Path(checkpoint.best_model_path).name} (step {step}, {checkpoint.monitor} {float(checkpoint.best_model_score):.6g})"
 
 
-def log_deviations(client: RetryingClient, run_id: str, model) -> None:
-    """The model's departures from its paper (its `deviations()`), one param each: deviation.1, ..."""
-    notes = model.deviations() if hasattr(model, "deviations") else []
+def log_deviations(client: RetryingClient, run_id: str, model, datamodule) -> None:
+    """The model's departures from its paper (its `deviations()`), one param each: deviation.1, ...;
+    the world's from the data it stands in for as deviation.data.1, ..."""
+    notes = [(f"deviation.{i}", note) for i, note in enumerate(getattr(model, "deviations", list)(), start=1)]
+    notes += [(f"deviation.data.{i}", note) for i, note in enumerate(getattr(datamodule, "deviations", list)(), start=1)]
     if notes:
-        client.log_batch(run_id, params=[Param(f"deviation.{i}", note[:6000]) for i, note in enumerate(notes, start=1)])
+        client.log_batch(run_id, params=[Param(key, note[:6000]) for key, note in notes])
 
 
 def log_artifacts(client: RetryingClient, run_id: str, model, datamodule, curves: dict[str, list[float]]) -> None:
@@ -289,9 +291,10 @@ def log_artifacts(client: RetryingClient, run_id: str, model, datamodule, curves
 
 
 def print_results(scalars: dict[str, float], tags: dict[str, str], view: str) -> None:
+    subsets = sorted(name for name in scalars if name.startswith("test/mse_") and name != "test/mse_t")  # _wrap, _contact
     names = [
-        "test/mse", "baseline/copylast_mse", "test/mae", "test/psnr", "test/ssim", "rollout/mse", "rollout/mse_closed",
-        "cf/mse", "cf/sensitivity", "test/mse_wrap", "params", "perf/train_seq_per_s", "train_time_s",
+        "test/mse", "baseline/copylast_mse", *subsets, "test/mae", "test/psnr", "test/ssim", "rollout/mse", "rollout/mse_closed",
+        "cf/mse", "cf/sensitivity", "params", "perf/train_seq_per_s", "train_time_s",
     ]  # fmt: skip
     width = max(map(len, names))
     lines = [f"results: model={tags['model']} data={tags['data']} seed={tags['seed']} config_hash={tags['config_hash']}"]

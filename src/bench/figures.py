@@ -10,7 +10,10 @@ import torch  # noqa: E402
 
 
 def _show(axis, image, title: str | None = None) -> None:
-    axis.imshow(image, cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
+    """A [H, W] map in grey, or a [C, H, W] frame: in colour if it has 3 channels, else their mean."""
+    if image.dim() == 3:
+        image = image.permute(1, 2, 0) if image.shape[0] == 3 else image.mean(0)
+    axis.imshow(image.clamp(0, 1), cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
     axis.set_xticks([])
     axis.set_yticks([])
     if title:
@@ -19,16 +22,23 @@ def _show(axis, image, title: str | None = None) -> None:
 
 @torch.no_grad()
 def prediction_strips(model, examples: dict[str, dict]):
-    """Paper Fig. 2-5 (and 9-10): per example, a row of true frames over a row of predictions."""
+    """Paper Fig. 2-5 (and 9-10): per example, a row of true frames over a row of predictions.
+
+    An example with `arrows` ([T, 4] pixels: column, row, d column, d row) draws a_t on the true x_t:
+    the push world's commanded displacement, from the end effector."""
     rows = [(name, kind) for name in examples for kind in ("true", "predicted")]
     columns = max(len(example["steps"]) for example in examples.values())
-    figure, axes = plt.subplots(len(rows), columns, figsize=(1.4 * columns, 1.2 * len(rows)), squeeze=False)
+    tile = 1.4 if next(iter(examples.values()))["frames"].shape[-1] <= 16 else 2.0  # inches: 32 x 32 frames larger
+    figure, axes = plt.subplots(len(rows), columns, figsize=(tile * columns, (tile - 0.2) * len(rows)), squeeze=False)
     for name, example in examples.items():
         predictions = model(example["frames"][None], example["actions"][None])[0]
         for kind, frames in (("true", example["frames"]), ("predicted", predictions)):
             row = rows.index((name, kind))
             for column, (step, label) in enumerate(zip(example["steps"], example["labels"])):
-                _show(axes[row, column], frames[step].mean(0).clamp(0, 1), label if row % 2 == 0 else None)
+                _show(axes[row, column], frames[step], label if row % 2 == 0 else None)
+                if kind == "true" and "arrows" in example:
+                    x, y, dx, dy = example["arrows"][step].tolist()
+                    axes[row, column].arrow(x, y, dx, dy, color="red", width=0.25, head_width=1.2, head_length=0.8, length_includes_head=True)
             axes[row, 0].set_ylabel(f"{name}\n{kind}", fontsize=8)
             for column in range(len(example["steps"]), columns):
                 axes[row, column].axis("off")

@@ -76,6 +76,7 @@ class Evaluation(torch.nn.Module):
         self.cf_change = StepErrors(1)
         self.ssim = StructuralSimilarityIndexMeasure(**SSIM_WINDOW)
         self.subsets = torch.nn.ModuleDict({name: StepErrors(seq_len - 1) for name in subsets})
+        self.subsets_copylast = torch.nn.ModuleDict({name: StepErrors(seq_len - 1) for name in subsets})
 
     def update(self, model, batch: dict[str, Tensor]) -> None:
         frames, actions = batch["frames"], batch["actions"]
@@ -86,6 +87,7 @@ class Evaluation(torch.nn.Module):
         self.ssim.update(predictions[:, 1:].flatten(0, 1), target.flatten(0, 1))
         for name, metric in self.subsets.items():
             metric.update(predictions[:, 1:], target, batch[f"subset/{name}"][:, 1:])
+            self.subsets_copylast[name].update(frames[:, :-1], target, batch[f"subset/{name}"][:, 1:])
         end = self.context + self.horizon
         target = frames[:, self.context : end]
         if isinstance(getattr(model, "closed_loop", None), str):  # the PredNet family: each loop once
@@ -121,6 +123,7 @@ class Evaluation(torch.nn.Module):
         for name, metric in self.subsets.items():
             if metric.count.sum() > 0:  # a subset the test split never visits has no score
                 scalars[f"test/mse_{name}"] = metric.compute()["mse"]
+                scalars[f"baseline/copylast_mse_{name}"] = self.subsets_copylast[name].compute()["mse"]
         if self.cf.count.sum() > 0:
             scalars["cf/mse"] = self.cf.compute()["mse"]
             scalars["cf/sensitivity"] = self.cf_change.compute()["mae"]

@@ -10,7 +10,7 @@ Prints a table and writes `reports/perf/perf.json` and `reports/perf/perf.md`. R
    the same run;
 3. AFA-PredNet step time against num_gu (minimal size);
 4. PredNet step time against seq_len (minimal size);
-5. line-tracer generation frames/s with 1 worker and with all cores;
+5. world generation frames/s (line tracer, push) with 1 worker and with all cores;
 6. harness overhead: where the wall time of a short default run goes (MLflow, data, evaluation,
    training), and the wall time of a 4-job joblib sweep with n_jobs=1 and n_jobs=2;
 7. peak RSS of KITTI-size training, each in a subprocess of its own.
@@ -447,29 +447,34 @@ def section_memory(args, report: dict) -> None:
         log(f"  memory: {row['model']} at {row['size']}: peak RSS {row['rss_children_gb']:.3g} GB")
 
 
-def section_linetracer(args, report: dict) -> None:
+def section_generation(args, report: dict) -> None:
+    """Frames/s of each simulated world's generator (counterfactual probes included), 1 worker and all cores."""
     from data.linetracer import LineTracerDataModule
+    from data.push import PushDataModule
 
-    # 16 episodes of the default length: long enough that the worker pool's start is a small part.
+    # Long enough that the worker pool's start is a small part: 16 episodes of each world's default length.
+    worlds = {"linetracer": (LineTracerDataModule, 200), "push": (PushDataModule, 60)}
     episodes = {"train": 8, "val": 4, "test": 4} if not args.quick else {"train": 1, "val": 1, "test": 1}
-    length = 200 if not args.quick else 20
-    rows = report.setdefault("linetracer", [])
-    for workers in sorted({1, os.cpu_count() or 1}) if not args.quick else [1]:
-        with tempfile.TemporaryDirectory(prefix="bench-perf-cache-") as cache_dir:
-            datamodule = LineTracerDataModule(
-                episodes=episodes, episode_length=length, seq_len=10, batch_size=1, cache_dir=cache_dir, workers=workers, seed=0
-            )
-            load_start, start = load(), time.perf_counter()
-            with contextlib.redirect_stderr(io.StringIO()):  # the generator's progress bars
-                datamodule.setup()
-            seconds = time.perf_counter() - start
-        frames = sum(episodes.values()) * length
-        probes = sum(episodes.values()) * datamodule.windows_per_episode
-        rows.append(
-            {"workers": workers, "episodes": episodes, "episode_length": length, "frames": frames, "cf_probes": probes,
-             "seconds": seconds, "frames_per_s": frames / seconds, "load_start": load_start, "load_end": load()}
-        )  # fmt: skip
-        log(f"  linetracer workers={workers}: {frames / seconds:.4g} frames/s")
+    rows = report.setdefault("generation", [])
+    for world, (datamodule_class, length) in worlds.items():
+        length = length if not args.quick else 20
+        for workers in sorted({1, os.cpu_count() or 1}) if not args.quick else [1]:
+            with tempfile.TemporaryDirectory(prefix="bench-perf-cache-") as cache_dir:
+                datamodule = datamodule_class(
+                    episodes=episodes, episode_length=length, seq_len=10, batch_size=1, cache_dir=cache_dir, workers=workers, seed=0
+                )
+                load_start, start = load(), time.perf_counter()
+                with contextlib.redirect_stderr(io.StringIO()):  # the generator's progress bars
+                    datamodule.setup()
+                seconds = time.perf_counter() - start
+            frames = sum(episodes.values()) * length
+            probes = sum(episodes.values()) * datamodule.windows_per_episode
+            rows.append(
+                {"world": world, "frame": f"{datamodule.channels}x{datamodule.height}x{datamodule.width}", "workers": workers,
+                 "episodes": episodes, "episode_length": length, "frames": frames, "cf_probes": probes,
+                 "seconds": seconds, "frames_per_s": frames / seconds, "load_start": load_start, "load_end": load()}
+            )  # fmt: skip
+            log(f"  {world} workers={workers}: {frames / seconds:.4g} frames/s")
 
 
 def section_harness(args, report: dict) -> None:
@@ -659,11 +664,11 @@ def markdown(report: dict) -> str:
         for r in report["seq_len"]:
             lines.append(f"| {r['seq_len']} | {r['step_s']:.4g} | {r['relative']:.2f} | {r['linear_relative']:.0f} | {r['cpu_s']:.4g} | {r['load_start']:.2f}-{r['load_end']:.2f} |")
         lines.append("")
-    if report.get("linetracer"):
-        lines += ["## Line-tracer generation", "", "| workers | episodes x frames | seconds | frames/s | load |", "| ---: | --- | ---: | ---: | --- |"]
-        for r in report["linetracer"]:
+    if report.get("generation"):
+        lines += ["## World generation (counterfactual probes included)", "", "| world | frame | workers | episodes x frames | seconds | frames/s | load |", "| --- | --- | ---: | --- | ---: | ---: | --- |"]
+        for r in report["generation"]:
             count = sum(r["episodes"].values())
-            lines.append(f"| {r['workers']} | {count} x {r['episode_length']} | {r['seconds']:.3g} | {r['frames_per_s']:.4g} | {r['load_start']:.2f}-{r['load_end']:.2f} |")
+            lines.append(f"| {r['world']} | {r['frame']} | {r['workers']} | {count} x {r['episode_length']} | {r['seconds']:.3g} | {r['frames_per_s']:.4g} | {r['load_start']:.2f}-{r['load_end']:.2f} |")
         lines.append("")
     if "harness" in report:
         h = report["harness"]
@@ -728,7 +733,7 @@ def cpu_name() -> str:
     return platform.processor() or "unknown CPU"
 
 
-SECTIONS = ("steps", "num_gu", "seq_len", "memory", "linetracer", "harness", "sweep")
+SECTIONS = ("steps", "num_gu", "seq_len", "memory", "generation", "harness", "sweep")
 
 
 def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
@@ -767,7 +772,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
         if "--models" not in " ".join(argv):
             args.models = ["prednet"]
         if "--sections" not in " ".join(argv):
-            args.sections = ["steps", "num_gu", "seq_len", "memory", "linetracer"]
+            args.sections = ["steps", "num_gu", "seq_len", "memory", "generation"]
         args.warmup = 1 if args.warmup is None else args.warmup
         args.repeats = 2 if args.repeats is None else args.repeats
         args.matmul_n = min(args.matmul_n, 512)
@@ -808,7 +813,7 @@ def main(argv: list[str] | None = None) -> dict | None:
     out_dir.mkdir(parents=True, exist_ok=True)
     runners = {
         "steps": section_steps, "num_gu": section_num_gu, "seq_len": section_seq_len, "memory": section_memory,
-        "linetracer": section_linetracer, "harness": section_harness, "sweep": section_sweep,
+        "generation": section_generation, "harness": section_harness, "sweep": section_sweep,
     }  # fmt: skip
     for section in SECTIONS:  # in this order: memory reuses the steps' subprocess rows
         if section in args.sections:

@@ -290,7 +290,8 @@ def build(client, selection: Selection, folder: Path) -> tuple[list, pd.DataFram
 RESULTS_NOTE = (
     "Mean ± half-width of the 95% confidence interval over seeds (t-distribution, n − 1 degrees of freedom; "
     "n = seeds that finished). Lower is better for MSE, higher for PSNR and SSIM; per-pixel means over t ≥ 1. "
-    "The copy-last row is `baseline/copylast_mse` (x̂_t = x_{t−1} on the same test batches), one value per seed."
+    "The copy-last row is `baseline/copylast_mse` (x̂_t = x_{t−1} on the same test batches), one value per seed; "
+    "beside a subset's `test/mse_<subset>` (frames a push made, a pixel wrapped), copy-last on the same frames."
 )
 COMPARISON_NOTE = "p-values are not corrected for multiple comparisons; with few seeds the test has little power."
 CURVES_NOTE = (
@@ -306,7 +307,10 @@ CLOSED_LOOP_NOTE = (
     "the one its `eval.closed_loop` names. ConvLSTM has one closed loop (x̂_{t−1} stands in for its input x_{t−1}), "
     "copy-last repeats the last true frame. Mean ± 95% CI half-width over seeds."
 )
-DEVIATIONS_NOTE = "Where each model departs from its paper, as logged with every run (params `deviation.N`)."
+DEVIATIONS_NOTE = (
+    "Where each model departs from its paper, and each world from the data it stands in for, as logged with every run "
+    "(params `deviation.N`, `deviation.data.N`)."
+)
 
 
 def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, failed: pd.DataFrame) -> list[str]:
@@ -373,6 +377,9 @@ def fixed(settings: pd.DataFrame, keys: list[str]) -> list:
 def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The results table twice: numeric (results.csv) and as text for the report; copy-last last."""
     finished = runs[runs.status == "FINISHED"]
+    # A world's step subsets (test/mse_wrap, test/mse_contact) follow test/mse, with copy-last's on the same frames.
+    subsets = sorted(name.removeprefix("metrics.") for name in runs.columns if name.startswith("metrics.test/mse_") and name != "metrics.test/mse_t")
+    metrics = [TABLE_METRICS[0], *subsets, *TABLE_METRICS[1:]]
     numeric, shown = [], []
     for label in order:
         mine = runs.configuration == label
@@ -383,22 +390,28 @@ def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: 
         ordered = runs[mine].sort_values("params.seed", key=natural)  # which runs, from which code
         row |= {"git_sha": " ".join(sorted(set(column(ordered, "tags.git_sha")))), "config_hash": " ".join(column(ordered, "tags.config_hash")), "run_id": " ".join(ordered.run_id)}
         text = {**(setting or {"configuration": label}), "n": f"{len(done)}" + (f" (+{failed} failed)" if failed else "")}
-        for metric in TABLE_METRICS:
+        for metric in metrics:
             mean, half, _ = mean_ci(done.get(f"metrics.{metric}", pd.Series(dtype=float)))
             row.update({f"{metric}_mean": mean, f"{metric}_ci95": half})
             text[metric] = cell(metric, mean, half)
         numeric.append(row)
         shown.append(text)
     if not finished.empty:
-        mean, half, n = mean_ci(per_seed_baseline(finished))
-        numeric.append({"configuration": "copy-last (reference)", "n": n, "failed": 0, f"{HEADLINE}_mean": mean, f"{HEADLINE}_ci95": half})
-        shown.append({(keys or ["configuration"])[0]: "copy-last (reference)", "n": str(n), HEADLINE: cell(HEADLINE, mean, half)})
+        row, text = {"configuration": "copy-last (reference)", "failed": 0}, {(keys or ["configuration"])[0]: "copy-last (reference)"}
+        for metric in (HEADLINE, *subsets):
+            mean, half, n = mean_ci(per_seed_baseline(finished, BASELINE + metric.removeprefix(HEADLINE)))
+            row.update({f"{metric}_mean": mean, f"{metric}_ci95": half} | ({"n": n} if metric == HEADLINE else {}))
+            text.update({metric: cell(metric, mean, half)} | ({"n": str(n)} if metric == HEADLINE else {}))
+        numeric.append(row)
+        shown.append(text)
     return pd.DataFrame(numeric), pd.DataFrame(shown).fillna("—")
 
 
-def per_seed_baseline(runs: pd.DataFrame) -> pd.Series:
+def per_seed_baseline(runs: pd.DataFrame, metric: str = BASELINE) -> pd.Series:
     """Copy-last's error once per seed (and data): every run of a seed logs the same value."""
-    return runs.groupby([column(runs, "tags.data"), runs["params.seed"]])[f"metrics.{BASELINE}"].mean()
+    if f"metrics.{metric}" not in runs:  # runs from before the harness logged it
+        return pd.Series(dtype=float)
+    return runs.groupby([column(runs, "tags.data"), runs["params.seed"]])[f"metrics.{metric}"].mean()
 
 
 def comparisons(finished: pd.DataFrame, order: list[str]) -> list[str]:
@@ -441,13 +454,15 @@ def closed_loop_table(histories: pd.DataFrame, finished: pd.DataFrame, order: li
 
 
 def deviations(runs: pd.DataFrame):
-    """Each model's logged deviations (params deviation.N), once per model."""
-    keys = sorted((key for key in runs if key.startswith("params.deviation.")), key=lambda key: int(key.rsplit(".", 1)[-1]))
-    model = column(runs, "tags.model")
+    """Each model's logged deviations (params deviation.N), once per model; then each world's
+    (params deviation.data.N), once per world."""
     lines = []
-    for name in sorted(model.unique()):
-        notes = [note for key in keys for note in runs.loc[model == name, key].dropna().unique() if note]
-        lines += [f"`{name}`: {note}" for note in notes]
+    for tag, pattern in (("model", r"params\.deviation\.\d+"), ("data", r"params\.deviation\.data\.\d+")):
+        keys = sorted((key for key in runs if re.fullmatch(pattern, key)), key=lambda key: int(key.rsplit(".", 1)[-1]))
+        names = column(runs, f"tags.{tag}")
+        for name in sorted(names.unique()):
+            notes = [note for key in keys for note in runs.loc[names == name, key].dropna().unique() if note]
+            lines += [f"`{name}`: {note}" if tag == "model" else f"`data={name}`: {note}" for note in notes]
     return ("list", lines) if lines else ("p", "None logged (copy-last has nothing to deviate from; runs older than this report's code logged none).")
 
 

@@ -38,26 +38,16 @@ serves stale data.
 
 from __future__ import annotations
 
-import hashlib
-import importlib.metadata
-import logging
-import multiprocessing
 import tempfile
-import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pybullet
-import torch
 from PIL import Image, ImageDraw
-from tqdm import tqdm
 
-from data import cache
-from data.datamodule import SPLITS, SequenceDataModule
-
-log = logging.getLogger(__name__)
+from data.episodes import EpisodeDataModule
 ASSETS = Path(__file__).parent / "assets"
 
 # Time and actuation
@@ -381,63 +371,7 @@ def run_episode(settings: EpisodeSettings, seed: Sequence[int]) -> dict[str, np.
     return {"frames": frames, "actions": actions, "cf_actions": cf_actions, "cf_frames": cf_frames}
 
 
-def _run_job(job: tuple[EpisodeSettings, tuple[int, int]]) -> dict[str, np.ndarray]:
-    return run_episode(*job)
-
-
-def run_episodes(settings: EpisodeSettings, seeds: list[tuple[int, int]], workers: int, desc: str) -> dict[str, torch.Tensor]:
-    """Run episodes in `workers` processes (in this one if 1) and stack them: [E, ...] per key."""
-    jobs = [(settings, seed) for seed in seeds]
-    results = []
-    with tqdm(total=len(jobs) * settings.length, unit="frame", desc=desc, dynamic_ncols=True) as bar:
-        if workers == 1:
-            for job in jobs:
-                results.append(_run_job(job))
-                bar.update(settings.length)
-        else:
-            # fork: the workers need only numpy and pybullet, and re-importing torch and
-            # lightning in every spawned process would cost seconds.
-            method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-            with multiprocessing.get_context(method).Pool(min(workers, len(jobs))) as pool:
-                for episode in pool.imap(_run_job, jobs):  # in order: the result does not depend on `workers`
-                    results.append(episode)
-                    bar.update(settings.length)
-    return {key: torch.from_numpy(np.stack([episode[key] for episode in results])) for key in results[0]}
-
-
-# ---------------------------------------------------------------------------------------------
-# Datamodule
-
-
-def windows(episodes: dict[str, torch.Tensor], seq_len: int, stride: int) -> dict[str, torch.Tensor]:
-    """Cut [E, L, ...] episodes into [E * W, seq_len, ...] windows starting every `stride` frames."""
-    count, length = episodes["frames"].shape[:2]
-    starts = torch.arange(0, length - seq_len + 1, stride)
-    index = starts[:, None] + torch.arange(seq_len)  # [W, T]
-    rows = count * len(starts)
-    return {
-        "frames": episodes["frames"][:, index].reshape(rows, seq_len, *episodes["frames"].shape[2:]),
-        "actions": episodes["actions"][:, index].reshape(rows, seq_len, -1),
-        "cf_actions": episodes["cf_actions"].reshape(rows, -1),
-        "cf_frames": episodes["cf_frames"].reshape(rows, *episodes["cf_frames"].shape[2:]),
-    }
-
-
-def source_hash() -> str:
-    """Hash of the code and assets that generate the data: any change to them misses old caches."""
-    digest = hashlib.sha256()
-    for path in (Path(__file__), ASSETS / "linetracer.urdf", ASSETS / "floor.obj"):
-        digest.update(path.read_bytes())
-    return digest.hexdigest()[:16]
-
-
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name}={value!r} is invalid: use an integer, 1 or more")
-    return value
-
-
-class LineTracerDataModule(SequenceDataModule):
+class LineTracerDataModule(EpisodeDataModule):
     """Windows of line-tracer episodes; every split is whole episodes on tracks of its own.
 
     `episodes` gives the number of episodes per split, each `episode_length` frames long, cut into
@@ -445,6 +379,9 @@ class LineTracerDataModule(SequenceDataModule):
     (cf_actions, cf_frames) for its last step. Settings are described in conf/data/linetracer.yaml.
     """
 
+    world = "linetracer"
+    sources = (Path(__file__), ASSETS / "linetracer.urdf", ASSETS / "floor.obj")
+    run_episode = staticmethod(run_episode)
     channels = 1
     dt = DT
 
@@ -467,79 +404,25 @@ class LineTracerDataModule(SequenceDataModule):
         seed: int = 0,
         loader_workers: int = 0,
     ):
-        episodes = dict(episodes) if episodes is not None else {"train": 60, "val": 8, "test": 16}
-        if set(episodes) != set(SPLITS):
-            raise ValueError(f"episodes={episodes} is invalid: give a count for each of {', '.join(SPLITS)}")
-        for split in SPLITS:
-            _positive_int(f"episodes.{split}", episodes[split])
-        self.supersample = _positive_int("supersample", supersample)
-        self.workers = _positive_int("workers", workers)
-        self.stride = _positive_int("stride", stride)
-        self.episode_length = _positive_int("episode_length", episode_length)
-        if episode_length < seq_len:
-            raise ValueError(f"episode_length={episode_length} is shorter than seq_len={seq_len}: an episode must hold a window")
-        if not noise_std >= 0:
-            raise ValueError(f"noise_std={noise_std} is invalid: use 0 or more (action units)")
-        if not 0 <= noise_corr < 1:
-            raise ValueError(f"noise_corr={noise_corr} is invalid: use a correlation in [0, 1)")
         if not 0 < cf_shift <= 2:
             raise ValueError(f"cf_shift={cf_shift} is invalid: use a turn in (0, 2] action units")
         tracks = tuple(tracks)
         if not tracks or not set(tracks) <= set(TRACK_KINDS):
             raise ValueError(f"tracks={list(tracks)} is invalid: use a non-empty list of {', '.join(TRACK_KINDS)}")
-        self.windows_per_episode = (episode_length - seq_len) // stride + 1
-        train_windows = episodes["train"] * self.windows_per_episode
-        if train_windows < batch_size:
-            raise ValueError(
-                f"episodes.train={episodes['train']} gives {train_windows} training windows, fewer than "
-                f"batch_size={batch_size}: raise episodes.train or episode_length, or lower stride or batch_size"
-            )
         super().__init__(
             height=height, width=width, seq_len=seq_len, batch_size=batch_size,
-            num_sequences={split: count * self.windows_per_episode for split, count in episodes.items()},
-            seed=seed, loader_workers=loader_workers,
+            episodes=episodes if episodes is not None else {"train": 60, "val": 8, "test": 16},
+            episode_length=episode_length, stride=stride, supersample=supersample, noise_std=noise_std, noise_corr=noise_corr,
+            cache_dir=cache_dir, workers=workers, seed=seed, loader_workers=loader_workers,
         )
         self.action_dim = 2
-        self.episodes = episodes
-        self.noise_std, self.noise_corr, self.cf_shift, self.tracks = float(noise_std), float(noise_corr), float(cf_shift), tracks
-        self.cache_dir = cache_dir
-        self.episode_data: dict[str, dict[str, torch.Tensor]] = {}  # split -> whole episodes, [E, L, ...]
+        self.cf_shift, self.tracks = float(cf_shift), tracks
 
     def episode_settings(self) -> EpisodeSettings:
-        # Window w of an episode ends at frame w * stride + seq_len - 1, made by a_{that - 1}.
-        probes = tuple(w * self.stride + self.seq_len - 2 for w in range(self.windows_per_episode))
         return EpisodeSettings(
-            self.height, self.width, self.supersample, self.episode_length, probes,
+            self.height, self.width, self.supersample, self.episode_length, self.probes(),
             self.noise_std, self.noise_corr, self.cf_shift, self.tracks,
         )
-
-    def cache_settings(self, split: str, seed: int) -> dict:
-        """Everything that changes a split's data: its cache entry is keyed by this."""
-        settings = asdict(self.episode_settings())
-        settings.pop("probes")  # follows from seq_len, stride and length
-        return {
-            "world": "linetracer", "source": source_hash(), "pybullet": importlib.metadata.version("pybullet"),
-            "split": split, "seed": seed, "episodes": self.episodes[split],
-            "seq_len": self.seq_len, "stride": self.stride, **settings,
-        }
-
-    def generate(self, split: str, seed: int) -> dict[str, torch.Tensor]:
-        settings = self.cache_settings(split, seed)
-        name = f"linetracer-{split}-{cache.settings_key(settings)}"
-        with cache.locked(self.cache_dir, name):  # parallel jobs generate an entry once
-            tensors = cache.load(self.cache_dir, name, settings)  # whole episodes, [E, L, ...]
-            if tensors is None:
-                cache.ensure_writable(self.cache_dir)  # before spending the time to generate
-                started = time.perf_counter()
-                seeds = [(seed, index) for index in range(self.episodes[split])]
-                tensors = run_episodes(self.episode_settings(), seeds, self.workers, desc=f"linetracer {split}")
-                info = {"generation_s": round(time.perf_counter() - started, 2), "workers": self.workers}
-                cache.save(self.cache_dir, name, tensors, settings, info)
-                log.info("linetracer %s: generated in %.1f s and cached as %s/%s.pt", split, info["generation_s"], self.cache_dir, name)
-            else:
-                log.info("linetracer %s: loaded %s/%s.pt", split, self.cache_dir, name)
-        self.episode_data[split] = tensors
-        return windows(tensors, self.seq_len, self.stride)
 
     def example_sequences(self) -> dict[str, dict]:
         """The paper's Fig. 9: test episode 0 at 0, 0.8, 1.6, 2.4 and 2.8 s (steps that the episode holds)."""

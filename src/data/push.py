@@ -1,0 +1,457 @@
+"""A robot arm pushing objects on a table, seen in colour from above: the action decides what moves.
+
+The world of Finn et al. 2016's push data and BAIR robot pushing, built in PyBullet (DIRECT mode,
+TinyRenderer, headless) since nothing here can download those data sets. A tray (a square table
+with a low rim, 0.38 m inside) holds `objects` objects of different colours, shapes (box,
+cylinder, long box) and masses, placed by the episode's seed. A two-link arm (assets/pusharm.urdf)
+stands beside the tray; both its joints turn about z, and its vertical pusher reaches down to
+TIP_HEIGHT above the table, so the end effector moves in the table plane at a fixed height, and
+only the pusher touches the objects.
+
+Every control step of DT = 0.1 s (24 physics substeps of 1/240 s):
+1. a fixed camera 1 m above the tray's centre, looking straight down, renders the RGB frame x_t
+   (`height` x `width`, 0.40 m of table across; row 0 is the far side, the arm enters from the
+   bottom). The image is rendered `supersample` times larger and box-averaged down (anti-aliased);
+2. the pushing policy chooses a_t: the commanded displacement of the end effector in the table
+   plane, (dx, dy) / MAX_STEP, each in [-1, 1] (x to the image's right, y to its top);
+3. inverse kinematics (pybullet.calculateInverseKinematics) turns the tip's position plus the
+   displacement, kept inside the tray, into joint angles, which the joints' position servos reach
+   within the step; that yields x_{t+1}. Whether the pusher touched an object during the step
+   (PyBullet contact points) is the frame's flag `subset/contact`: x_{t+1} is a pushed frame.
+
+The policy pushes: it picks an object and a direction toward a random point of the tray, moves to
+a spot behind the object, then through it for a few steps, and picks again when the push is done,
+now and then at random (`switch_prob`), or when it cannot reach the spot; 30% of its choices are a
+move to a random point instead. AR(1) noise (`noise_std`, `noise_corr`) is added to every command.
+With the defaults 59-67% of the frames are pushed ones (measured per split at seed 0; the
+datamodule's `contact_share`): 3 objects crowd a 38 cm tray, and moves graze them too.
+
+Counterfactual frames, as in the line tracer: for the step that ends each window, the state before
+a_{T-2} is saved, the action is replaced by `cf_action` = a_{T-2} turned by +-`cf_angle` degrees
+(random side, same length), that step is simulated and rendered, and the state is restored
+(bit-identical: the factual episode goes on unchanged).
+
+Episodes, windows, workers and the cache are data/episodes.py's, as for the line tracer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pybullet
+import torch
+
+from data.episodes import EpisodeDataModule, positive_int
+
+ASSETS = Path(__file__).parent / "assets"
+
+# Time and actuation
+DT = 0.1  # s per control step and per frame (BAIR robot pushing records at about 10 Hz)
+SUBSTEPS = 24  # physics steps of 1/240 s, PyBullet's default
+MAX_STEP = 0.03  # m: an action of 1 moves the tip 3 cm in one step (2.4 pixels at 32 x 32)
+JOINT_FORCE = 200.0  # N m: the servos are not slowed down by what they push
+POSITION_GAIN = 1.0  # of the servos: the tip keeps up with its waypoints (PyBullet's default 0.1 makes 66% of each step)
+TIP_HEIGHT = 0.01  # m above the table: the pusher's bottom (pusharm.urdf)
+PUSHER_RADIUS = 0.015
+ARM_BASE = (0.0, -0.40)  # beside the tray, below the image's bottom edge
+
+# Table, tray and camera (metres)
+TRAY = 0.19  # half the inside width of the rim
+RIM = (0.01, 0.03)  # the rim's thickness and height
+REACH = TRAY - PUSHER_RADIUS - 0.005  # the tip's targets stay within +-REACH of the centre
+VIEW = 0.40  # table seen across the frame
+CAMERA_HEIGHT = 1.0
+TABLE_COLOUR = (0.78, 0.72, 0.62)
+RIM_COLOUR = (0.45, 0.35, 0.28)
+
+# Objects: shapes and colours an episode's seed chooses from, half-sizes and masses it draws.
+SHAPES = ("box", "cylinder", "long_box")
+COLOURS = ((0.85, 0.15, 0.15), (0.15, 0.65, 0.25), (0.15, 0.3, 0.85), (0.95, 0.8, 0.1), (0.75, 0.2, 0.75), (0.1, 0.75, 0.8))
+HALF_SIZE = (0.025, 0.035)
+HEIGHT = 0.04
+MASS = (0.1, 0.8)  # kg
+FRICTION = 0.5  # objects on the table
+
+# Policy (commands in action units)
+APPROACH_SPEED = 1.0
+PUSH_SPEED = (0.5, 1.0)
+PUSH_STEPS = (4, 12)
+BEHIND = 0.02  # m between the pusher and the object at the spot where a push starts
+APPROACH_STEPS = 25  # give up a spot not reached in this many steps
+FREE_MOVES = 0.3  # of the policy's choices are a move to a random point, not a push
+SETTLE_STEPS = 3  # steps with the arm still before recording: objects come to rest on the table
+
+EXAMPLE_STEPS = (1, 2, 3, 4, 5, 6, 7, 8)
+
+
+@dataclass(frozen=True)
+class Thing:
+    """An object on the table: its shape, half-size (the radius of a cylinder; a long box is twice
+    as long as wide), colour and mass."""
+
+    shape: str
+    half: float
+    colour: tuple[float, float, float]
+    mass: float
+
+    @property
+    def radius(self) -> float:
+        """Of a circle around it in the table plane."""
+        return self.half * (np.sqrt(5) if self.shape == "long_box" else np.sqrt(2) if self.shape == "box" else 1.0)
+
+
+def place(count: int, rng: np.random.Generator) -> tuple[list[Thing], np.ndarray, np.ndarray, np.ndarray]:
+    """`count` objects with distinct colours at positions [count, 2] and yaws [count] that do not
+    overlap each other or the rim, and a start position of the tip clear of them."""
+    colours = rng.choice(len(COLOURS), size=count, replace=False)
+    things = [
+        Thing(SHAPES[rng.integers(len(SHAPES))], float(rng.uniform(*HALF_SIZE)), COLOURS[c], float(rng.uniform(*MASS))) for c in colours
+    ]
+    radii = [thing.radius for thing in things] + [PUSHER_RADIUS]
+    positions: list[np.ndarray] = []
+    for radius in radii:
+        while True:  # rejection sampling; the tray has room for many more than the default 3
+            limit = (REACH if radius == PUSHER_RADIUS else TRAY) - radius - 0.005
+            point = rng.uniform(-limit, limit, 2)
+            if all(np.linalg.norm(point - other) > radius + radii[i] + 0.01 for i, other in enumerate(positions)):
+                positions.append(point)
+                break
+    return things, np.array(positions[:-1]), rng.uniform(0, np.pi, count), positions[-1]
+
+
+def yaw_quaternion(yaw: float) -> list[float]:
+    return [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]
+
+
+class Simulator:
+    """One PyBullet world in DIRECT mode: the tray, its objects and the arm. Use as a context manager."""
+
+    def __init__(self, height: int, width: int, supersample: int):
+        self.height, self.width, self.supersample = height, width, supersample
+        self.client = pybullet.connect(pybullet.DIRECT)
+        c = self.client
+        fov = np.degrees(2 * np.arctan(VIEW / 2 / CAMERA_HEIGHT))  # across the rows; square pixels
+        self.projection = pybullet.computeProjectionMatrixFOV(fov, width / height, 0.1, 2.0, physicsClientId=c)
+        self.view = pybullet.computeViewMatrix([0, 0, CAMERA_HEIGHT], [0, 0, 0], [0, 1, 0], physicsClientId=c)
+
+    def __enter__(self) -> Simulator:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        pybullet.disconnect(self.client)
+
+    def _static_box(self, centre, half_extents, colour) -> None:
+        c = self.client
+        collision = pybullet.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half_extents, physicsClientId=c)
+        visual = pybullet.createVisualShape(pybullet.GEOM_BOX, halfExtents=half_extents, rgbaColor=[*colour, 1], physicsClientId=c)
+        pybullet.createMultiBody(0, collision, visual, centre, physicsClientId=c)
+
+    def reset(self, things: Sequence[Thing], positions: np.ndarray, yaws: np.ndarray, tip: np.ndarray) -> None:
+        """A fresh world: `things` at `positions` turned by `yaws`, the tip over `tip`."""
+        c = self.client
+        pybullet.resetSimulation(physicsClientId=c)
+        pybullet.setGravity(0, 0, -9.81, physicsClientId=c)
+        pybullet.setTimeStep(DT / SUBSTEPS, physicsClientId=c)
+        # Broadphase pairs in a fixed order: without it the pairs that a probe's contacts created
+        # change the solver's order after restoreState, and the factual episode drifts (seen here).
+        pybullet.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=c)
+        self._static_box([0, 0, -0.01], [0.5, 0.5, 0.01], TABLE_COLOUR)  # the table: its top is z = 0
+        thickness, rim_height = RIM
+        for axis in range(2):
+            for side in (-1, 1):
+                centre, half = [0.0, 0.0, rim_height / 2], [TRAY + 2 * thickness, TRAY + 2 * thickness, rim_height / 2]
+                centre[axis], half[axis] = side * (TRAY + thickness), thickness
+                self._static_box(centre, half, RIM_COLOUR)
+        self.objects = [self._add(thing, position, yaw) for thing, position, yaw in zip(things, positions, yaws)]
+        self.arm = pybullet.loadURDF(str(ASSETS / "pusharm.urdf"), [*ARM_BASE, 0], useFixedBase=True, physicsClientId=c)
+        joints = range(pybullet.getNumJoints(self.arm, physicsClientId=c))
+        names = {pybullet.getJointInfo(self.arm, j, physicsClientId=c)[12].decode(): j for j in joints}  # by child link
+        self.joints, self.pusher, self.tip_link = [names["upper_arm"], names["forearm"]], names["pusher"], names["tip"]
+        for joint, angle in zip(self.joints, self._angles(tip)):
+            pybullet.resetJointState(self.arm, joint, angle, physicsClientId=c)
+        for _ in range(SETTLE_STEPS):
+            self.step(np.zeros(2))
+
+    def _add(self, thing: Thing, position: np.ndarray, yaw: float) -> int:
+        c = self.client
+        if thing.shape == "cylinder":
+            shape = {"shapeType": pybullet.GEOM_CYLINDER, "radius": thing.half}
+            collision = pybullet.createCollisionShape(height=HEIGHT, **shape, physicsClientId=c)
+            visual = pybullet.createVisualShape(length=HEIGHT, rgbaColor=[*thing.colour, 1], **shape, physicsClientId=c)
+        else:
+            long = 2.0 if thing.shape == "long_box" else 1.0
+            shape = {"shapeType": pybullet.GEOM_BOX, "halfExtents": [thing.half * long, thing.half, HEIGHT / 2]}
+            collision = pybullet.createCollisionShape(**shape, physicsClientId=c)
+            visual = pybullet.createVisualShape(rgbaColor=[*thing.colour, 1], **shape, physicsClientId=c)
+        body = pybullet.createMultiBody(thing.mass, collision, visual, [*position, HEIGHT / 2], yaw_quaternion(yaw), physicsClientId=c)
+        pybullet.changeDynamics(body, -1, lateralFriction=FRICTION, physicsClientId=c)
+        return body
+
+    def _angles(self, tip: np.ndarray) -> list[float]:
+        """Joint angles that put the tip over `tip` (x, y), by PyBullet's inverse kinematics."""
+        target = [float(tip[0]), float(tip[1]), TIP_HEIGHT]
+        return list(pybullet.calculateInverseKinematics(
+            self.arm, self.tip_link, target, maxNumIterations=100, residualThreshold=1e-7, physicsClientId=self.client
+        ))  # fmt: skip
+
+    def tip(self) -> np.ndarray:
+        """The end effector's (x, y) in the table plane."""
+        return np.array(pybullet.getLinkState(self.arm, self.tip_link, computeForwardKinematics=True, physicsClientId=self.client)[4][:2])
+
+    def positions(self) -> np.ndarray:
+        """The objects' (x, y), [objects, 2]."""
+        return np.array([pybullet.getBasePositionAndOrientation(body, physicsClientId=self.client)[0][:2] for body in self.objects])
+
+    def step(self, action: np.ndarray) -> bool:
+        """Move the tip by `action` * MAX_STEP (kept inside the tray) for one control step: inverse
+        kinematics gives the joint angles there, and the servos follow a straight line to them in
+        joint space at constant speed (nearly straight for the tip over 3 cm), one waypoint per
+        substep, so that a push is steady rather than a kick. Returns whether the pusher touched an
+        object on the way."""
+        c = self.client
+        start = np.array([pybullet.getJointState(self.arm, joint, physicsClientId=c)[0] for joint in self.joints])
+        end = np.array(self._angles(np.clip(self.tip() + MAX_STEP * np.asarray(action, dtype=float), -REACH, REACH)))
+        touched = False
+        for k in range(1, SUBSTEPS + 1):
+            pybullet.setJointMotorControlArray(
+                self.arm, self.joints, pybullet.POSITION_CONTROL, targetPositions=list(start + (end - start) * k / SUBSTEPS),
+                forces=[JOINT_FORCE] * 2, positionGains=[POSITION_GAIN] * 2, physicsClientId=c,
+            )
+            pybullet.stepSimulation(physicsClientId=c)
+            touched = touched or any(pybullet.getContactPoints(self.arm, body, self.pusher, -1, physicsClientId=c) for body in self.objects)
+        return touched
+
+    def render(self) -> np.ndarray:
+        """The camera's RGB frame [3, height, width] in [0, 1], box-averaged from the supersampled render."""
+        s = self.supersample
+        _, _, rgba, _, _ = pybullet.getCameraImage(
+            self.width * s, self.height * s, self.view, self.projection,
+            renderer=pybullet.ER_TINY_RENDERER, flags=pybullet.ER_NO_SEGMENTATION_MASK, shadow=0,
+            lightDirection=[0.4, -0.3, 1.0], lightAmbientCoeff=0.6, lightDiffuseCoeff=0.4, lightSpecularCoeff=0.0,
+            physicsClientId=self.client,
+        )
+        rgb = np.reshape(rgba, (self.height * s, self.width * s, 4))[..., :3] / 255.0
+        return rgb.reshape(self.height, s, self.width, s, 3).mean(axis=(1, 3)).transpose(2, 0, 1).astype(np.float32)
+
+    def probe(self, action: np.ndarray) -> np.ndarray:
+        """The frame that `action` would produce from the current state, which is left unchanged."""
+        state = pybullet.saveState(physicsClientId=self.client)
+        self.step(action)
+        frame = self.render()
+        pybullet.restoreState(state, physicsClientId=self.client)
+        pybullet.removeState(state, physicsClientId=self.client)
+        return frame
+
+
+class Pusher:
+    """The pushing policy: to a spot behind an object, then through it toward a point of the tray;
+    now and then (FREE_MOVES of the choices) to a random point instead, as a robot repositions.
+
+    Commands are the direction to the goal at APPROACH_SPEED (slower when within one step of it)
+    or the push direction at a speed drawn per push, plus AR(1) noise n_t = rho n_{t-1} +
+    sqrt(1 - rho^2) sigma e_t, clipped to [-1, 1] per axis.
+    """
+
+    def __init__(self, things: Sequence[Thing], noise_std: float, noise_corr: float, switch_prob: float, rng: np.random.Generator):
+        self.radii = [thing.radius for thing in things]
+        self.noise_std, self.noise_corr, self.switch_prob, self.rng = noise_std, noise_corr, switch_prob, rng
+        self.noise = rng.normal(0.0, noise_std, 2)
+        self.done = True
+
+    def _spot(self, positions: np.ndarray) -> np.ndarray:
+        """Where the current move goes before pushing: the free point, or behind the target as seen
+        along the push direction."""
+        if self.free is not None:
+            return self.free
+        return positions[self.target] - self.direction * (self.radii[self.target] + PUSHER_RADIUS + BEHIND)
+
+    def _choose(self, positions: np.ndarray) -> None:
+        """A free point, or a target and push direction (toward a random point of the tray) whose
+        spot the tip can reach; after 8 tries (objects against the rim) the last, its spot kept inside."""
+        self.done, self.pushing, self.steps = False, False, 0
+        self.push_steps, self.speed = int(self.rng.integers(*PUSH_STEPS)), float(self.rng.uniform(*PUSH_SPEED))
+        self.free = self.rng.uniform(-REACH, REACH, 2) if self.rng.random() < FREE_MOVES else None
+        for _ in range(8 if self.free is None else 0):
+            self.target = int(self.rng.integers(len(positions)))
+            away = self.rng.uniform(-0.6 * TRAY, 0.6 * TRAY, 2) - positions[self.target]
+            angle = np.arctan2(away[1], away[0]) if np.linalg.norm(away) > 0.03 else self.rng.uniform(0, 2 * np.pi)
+            self.direction = np.array([np.cos(angle), np.sin(angle)])
+            if np.abs(self._spot(positions)).max() <= REACH:
+                break
+
+    def __call__(self, tip: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        if self.done or self.rng.random() < self.switch_prob:
+            self._choose(positions)
+        self.steps += 1
+        if not self.pushing and self.steps > APPROACH_STEPS:  # blocked on the way
+            self._choose(positions)
+        if not self.pushing:
+            offset = (np.clip(self._spot(positions), -REACH, REACH) - tip) / MAX_STEP
+            distance = np.linalg.norm(offset)
+            command = offset / max(distance, 1.0) * APPROACH_SPEED
+            if distance < 0.5:  # there: push, or choose again after a free move
+                self.pushing, self.done, self.steps = self.free is None, self.free is not None, 0
+        if self.pushing:
+            command = self.direction * self.speed
+            self.done = self.steps >= self.push_steps
+        fresh = self.rng.normal(0.0, self.noise_std * np.sqrt(1 - self.noise_corr**2), 2)
+        self.noise = self.noise_corr * self.noise + fresh
+        return np.clip(command + self.noise, -1.0, 1.0)
+
+
+def counterfactual(action: np.ndarray, angle: float, rng: np.random.Generator) -> np.ndarray:
+    """`action` turned by +-`angle` degrees (random side), clipped to [-1, 1]."""
+    turn = np.radians(angle) * rng.choice([-1.0, 1.0])
+    rotation = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    return np.clip(rotation @ action, -1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class EpisodeSettings:
+    """What an episode's data depends on, besides its seed."""
+
+    height: int
+    width: int
+    supersample: int
+    length: int  # frames
+    probes: tuple[int, ...]  # steps t at which to record a counterfactual x_{t+1}
+    objects: int
+    noise_std: float
+    noise_corr: float
+    switch_prob: float
+    cf_angle: float
+
+
+def run_episode(settings: EpisodeSettings, seed: Sequence[int]) -> dict[str, np.ndarray]:
+    """Push for one episode: frames [L, 3, H, W], actions [L, 2], subset/contact [L] (the step that
+    made x_t touched an object; never x_0), tip [L, 2] (the end effector in pixels: column, row),
+    cf_actions [P, 2], cf_frames [P, 3, H, W]. Separate random streams for the scene, the policy and
+    the counterfactuals keep the factual episode independent of where the probes are taken."""
+    scene_rng, policy_rng, cf_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(list(seed)).spawn(3))
+    things, positions, yaws, tip = place(settings.objects, scene_rng)
+    policy = Pusher(things, settings.noise_std, settings.noise_corr, settings.switch_prob, policy_rng)
+    length, shape = settings.length, (3, settings.height, settings.width)
+    episode = {
+        "frames": np.zeros((length, *shape), np.float32), "actions": np.zeros((length, 2), np.float32),
+        "subset/contact": np.zeros(length, bool), "tip": np.zeros((length, 2), np.float32),
+        "cf_actions": np.zeros((len(settings.probes), 2), np.float32), "cf_frames": np.zeros((len(settings.probes), *shape), np.float32),
+    }  # fmt: skip
+    probe_index = {step: i for i, step in enumerate(settings.probes)}
+    with Simulator(settings.height, settings.width, settings.supersample) as sim:
+        sim.reset(things, positions, yaws, tip)
+        for t in range(length):
+            episode["frames"][t] = sim.render()
+            episode["tip"][t] = pixels(sim.tip(), settings.height, settings.width)
+            episode["actions"][t] = policy(sim.tip(), sim.positions())
+            if t in probe_index:
+                i = probe_index[t]
+                episode["cf_actions"][i] = counterfactual(episode["actions"][t], settings.cf_angle, cf_rng)
+                episode["cf_frames"][i] = sim.probe(episode["cf_actions"][i])
+            touched = sim.step(episode["actions"][t])
+            if t + 1 < length:
+                episode["subset/contact"][t + 1] = touched
+    return episode
+
+
+def pixels(point: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(column, row) in the frame of a point in the table plane (row 0 is the far side, +y)."""
+    scale = height / VIEW  # pixels per metre at the table
+    return np.array([width / 2 + point[0] * scale - 0.5, height / 2 - point[1] * scale - 0.5])
+
+
+class PushDataModule(EpisodeDataModule):
+    """Windows of pushing episodes; every split is whole episodes with scenes of its own.
+
+    Settings are described in conf/data/push.yaml; `subset/contact` makes every run log
+    test/mse_contact, the error on the frames that a push made.
+    """
+
+    world = "push"
+    sources = (Path(__file__), ASSETS / "pusharm.urdf")
+    run_episode = staticmethod(run_episode)
+    dt = DT
+
+    def __init__(
+        self,
+        height: int = 32,
+        width: int = 32,
+        channels: int = 3,
+        seq_len: int = 10,
+        batch_size: int = 8,
+        episodes: Mapping[str, int] | None = None,
+        episode_length: int = 60,
+        stride: int = 5,
+        supersample: int = 4,
+        objects: int = 3,
+        noise_std: float = 0.2,
+        noise_corr: float = 0.5,
+        switch_prob: float = 0.03,
+        cf_angle: float = 90.0,
+        cache_dir: str = ".cache/bench",
+        workers: int = 2,
+        seed: int = 0,
+        loader_workers: int = 0,
+    ):
+        if channels != 3:
+            raise ValueError(f"channels={channels} is invalid: the push world renders RGB, set channels=3")
+        positive_int("objects", objects)
+        if objects > len(COLOURS):
+            raise ValueError(f"objects={objects} is invalid: use 1 to {len(COLOURS)} (one colour each)")
+        if height != width:
+            raise ValueError(f"height={height}, width={width} is invalid: the camera sees a square, use equal sizes (e.g. 32 or 64)")
+        if not 0 <= switch_prob <= 1:
+            raise ValueError(f"switch_prob={switch_prob} is invalid: use a probability in [0, 1]")
+        if not 0 < cf_angle <= 180:
+            raise ValueError(f"cf_angle={cf_angle} is invalid: use a turn in (0, 180] degrees")
+        super().__init__(
+            height=height, width=width, seq_len=seq_len, batch_size=batch_size,
+            episodes=episodes if episodes is not None else {"train": 96, "val": 12, "test": 24},
+            episode_length=episode_length, stride=stride, supersample=supersample, noise_std=noise_std, noise_corr=noise_corr,
+            cache_dir=cache_dir, workers=workers, seed=seed, loader_workers=loader_workers,
+        )
+        self.channels, self.action_dim = channels, 2
+        self.objects = objects
+        self.switch_prob, self.cf_angle = float(switch_prob), float(cf_angle)
+
+    def episode_settings(self) -> EpisodeSettings:
+        return EpisodeSettings(
+            self.height, self.width, self.supersample, self.episode_length, self.probes(),
+            self.objects, self.noise_std, self.noise_corr, self.switch_prob, self.cf_angle,
+        )
+
+    def deviations(self) -> list[str]:
+        """Where this world departs from the data it stands in for (logged with every run)."""
+        return [
+            "simulated in PyBullet (a two-link arm whose vertical pusher moves in the table plane, "
+            f"{self.objects} objects in a tray, a scripted pushing policy) in place of the recorded real-robot video of "
+            "Finn et al. 2016's push data and BAIR robot pushing, which cannot be downloaded here; "
+            f"{self.height} x {self.width} RGB frames, 2-D actions (the end effector's planar displacement); "
+            "its numbers are not comparable with results published on those data sets"
+        ]
+
+    def contact_share(self, split: str = "train") -> float:
+        """The share of frames x_t, t >= 1, that a push made."""
+        self.setup()
+        return float(self.episode_data[split]["subset/contact"][:, 1:].float().mean())
+
+    def example_sequences(self) -> dict[str, dict]:
+        """Test episode 0's first frames, with the tip's position for the action arrows."""
+        self.setup()
+        episode = self.episode_data["test"]
+        steps = [t for t in EXAMPLE_STEPS if t < self.seq_len]
+        arrows = torch_arrows(episode["tip"][0], episode["actions"][0], self.height / VIEW * MAX_STEP)
+        return {
+            "push": {
+                "frames": episode["frames"][0, : self.seq_len], "actions": episode["actions"][0, : self.seq_len],
+                "steps": steps, "labels": [f"t={t}" + (" (push)" if episode["subset/contact"][0, t] else "") for t in steps],
+                "arrows": arrows[: self.seq_len],
+            }
+        }  # fmt: skip
+
+
+def torch_arrows(tip: torch.Tensor, actions: torch.Tensor, scale: float) -> torch.Tensor:
+    """[L, 4] arrows (column, row, d column, d row) in pixels: from the tip along the commanded displacement."""
+    return torch.cat([tip, torch.stack([actions[:, 0], -actions[:, 1]], dim=1) * scale], dim=1)
