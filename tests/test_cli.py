@@ -134,7 +134,7 @@ BAD_INPUTS = [
     (["model.stack_sizes=[3,16]"], "model.stack_sizes[0]=3 must equal the data's channel count (1): set model.stack_sizes[0]=1"),
     (["data.num_sequences.train=16"], "data.num_sequences.train=16 is smaller than one batch (batch_size=32)"),
     (["data=linetracer", "data.episodes.train=1", "data.batch_size=64"], "data.episodes.train=1 gives"),
-    (["data=push", "data.objects=7"], "data.objects=7 is invalid: use 1 to 6 (one colour each)"),
+    (["data=push", "data.objects=7"], "data.objects=7 is invalid: use 1 to 4 (more may not fit in the tray)"),
     (["data=push", "data.width=48"], "data.height=32, width=48 is invalid: the camera sees a square"),
     (["tracking.uri=http://127.0.0.1:9"], "tracking.uri=http://127.0.0.1:9 is unreachable"),
     (["tracking.uri=file:./mlruns"], "tracking.uri=file:./mlruns is MLflow's retired file store: use tracking.uri=sqlite:///mlflow.db"),

@@ -65,6 +65,18 @@ def test_contact_flags_mark_the_frames_a_push_made(generated):
         assert not any(sim.step(np.array([0.0, -1.0])) for _ in range(3)), "no object below the tip's path"
 
 
+@pytest.mark.parametrize("count", [3, push.MAX_OBJECTS])
+def test_objects_are_placed_apart_inside_the_tray(count):
+    # Seed 567 with 3 objects puts the first two where the third has no room (placed again, not a hang).
+    for seed in (*range(50), 567):
+        things, positions, _, tip = push.place(count, np.random.default_rng(seed))
+        circles = [*zip(positions, [thing.radius for thing in things]), (tip, push.PUSHER_RADIUS)]
+        for i, (centre, radius) in enumerate(circles):
+            assert np.abs(centre).max() + radius <= push.TRAY, (seed, i)
+            assert all(np.linalg.norm(centre - other) > radius + r for other, r in circles[:i]), (seed, i)
+        assert len({thing.colour for thing in things}) == count
+
+
 def test_the_action_moves_the_tip_as_commanded():
     with push.Simulator(16, 16, 1) as sim:
         sim.reset([push.Thing("cylinder", 0.03, push.COLOURS[1], 0.3)], np.array([[0.12, 0.12]]), np.array([0.0]), np.array([-0.05, -0.05]))

@@ -16,7 +16,7 @@ batch_size: 8             # the default run ends 24% below copy-last at 8, 13% a
 episodes: {train: 96, val: 12, test: 24}   # episodes per split; each has its own scene
 episode_length: 60        # frames per episode (6 s)
 supersample: 4            # render 4x larger (128 x 128) and box-average down: anti-aliased edges
-objects: 3                # objects on the table, 1 to 6 (one colour each)
+objects: 3                # objects on the table, 1 to 4, each its own colour
 noise_std: 0.2            # exploration noise on each command (action units, std at every step)
 noise_corr: 0.5           # its correlation from one step to the next (AR(1))
 switch_prob: 0.03         # chance per step that the policy picks another object and direction

@@ -49,7 +49,7 @@ from data.episodes import EpisodeDataModule, positive_int
 ASSETS = Path(__file__).parent / "assets"
 
 # Time and actuation
-DT = 0.1  # s per control step and per frame (BAIR robot pushing records at about 10 Hz)
+DT = 0.1  # s per control step and per frame
 SUBSTEPS = 24  # physics steps of 1/240 s, PyBullet's default
 MAX_STEP = 0.03  # m: an action of 1 moves the tip 3 cm in one step (2.4 pixels at 32 x 32)
 JOINT_FORCE = 200.0  # N m: the servos are not slowed down by what they push
@@ -74,6 +74,7 @@ HALF_SIZE = (0.025, 0.035)
 HEIGHT = 0.04
 MASS = (0.1, 0.8)  # kg
 FRICTION = 0.5  # objects on the table
+MAX_OBJECTS = 4  # 5 long boxes may not fit in the tray at all
 
 # Policy (commands in action units)
 APPROACH_SPEED = 1.0
@@ -104,21 +105,24 @@ class Thing:
 
 
 def place(count: int, rng: np.random.Generator) -> tuple[list[Thing], np.ndarray, np.ndarray, np.ndarray]:
-    """`count` objects with distinct colours at positions [count, 2] and yaws [count] that do not
-    overlap each other or the rim, and a start position of the tip clear of them."""
+    """`count` objects with distinct colours at positions [count, 2] and yaws [count] whose circles
+    do not overlap each other or the rim, and a start position of the tip clear of them."""
     colours = rng.choice(len(COLOURS), size=count, replace=False)
     things = [
         Thing(SHAPES[rng.integers(len(SHAPES))], float(rng.uniform(*HALF_SIZE)), COLOURS[c], float(rng.uniform(*MASS))) for c in colours
     ]
-    radii = [thing.radius for thing in things] + [PUSHER_RADIUS]
+    radii = [thing.radius for thing in things] + [PUSHER_RADIUS]  # the tip last
     positions: list[np.ndarray] = []
-    for radius in radii:
-        while True:  # rejection sampling; the tray has room for many more than the default 3
-            limit = (REACH if radius == PUSHER_RADIUS else TRAY) - radius - 0.005
+    while len(positions) < len(radii):  # rejection sampling, one object after the other
+        index, radius = len(positions), radii[len(positions)]
+        limit = (REACH if index == count else TRAY - 0.005) - radius
+        for _ in range(10_000):
             point = rng.uniform(-limit, limit, 2)
             if all(np.linalg.norm(point - other) > radius + radii[i] + 0.01 for i, other in enumerate(positions)):
                 positions.append(point)
                 break
+        else:  # the objects placed so far leave no room for this one: place them all again
+            positions = []
     return things, np.array(positions[:-1]), rng.uniform(0, np.pi, count), positions[-1]
 
 
@@ -398,8 +402,8 @@ class PushDataModule(EpisodeDataModule):
         if channels != 3:
             raise ValueError(f"channels={channels} is invalid: the push world renders RGB, set channels=3")
         positive_int("objects", objects)
-        if objects > len(COLOURS):
-            raise ValueError(f"objects={objects} is invalid: use 1 to {len(COLOURS)} (one colour each)")
+        if objects > MAX_OBJECTS:
+            raise ValueError(f"objects={objects} is invalid: use 1 to {MAX_OBJECTS} (more may not fit in the tray)")
         if height != width:
             raise ValueError(f"height={height}, width={width} is invalid: the camera sees a square, use equal sizes (e.g. 32 or 64)")
         if not 0 <= switch_prob <= 1:
