@@ -95,6 +95,15 @@ def test_trainer_arguments_need_no_plus_and_max_steps_ends_with_a_validation(wor
     assert run.data.tags["evaluated_checkpoint"].startswith("best.ckpt (step 3, val/loss ")
 
 
+def test_bf16_mixed_run_logs_its_precision_and_fp32_scores(workdir):
+    result = run_cli([*QUICK, "trainer.precision=bf16-mixed"], workdir)
+    assert result.returncode == 0, result.stderr[-3000:]
+    _, run = only_run(workdir)
+    assert run.data.params["trainer.precision"] == "bf16-mixed"
+    metrics = run.data.metrics
+    assert 0 < metrics["test/mse"] < 1 and 0 < metrics["test/ssim"] <= 1 and metrics["baseline/copylast_mse"] > 0
+
+
 def test_piped_output_gets_a_line_per_epoch_not_a_bar(workdir):
     args = [arg for arg in QUICK if "enable_progress_bar" not in arg] + ["trainer.max_epochs=2"]
     result = run_cli(args, workdir)  # stdout and stderr are pipes here

@@ -106,3 +106,18 @@ def test_action_aware_oracle_scores_zero_and_moves_two_pixels_per_counterfactual
     assert all(value == 0 for value in curves["rollout/mse_h"]) and len(curves["rollout/mse_h"]) == 8
     assert scalars["cf/sensitivity"] == pytest.approx(2 / 96, abs=1e-12)
     assert scalars["baseline/copylast_mse"] == pytest.approx(2 / 96, abs=1e-12)
+
+
+def test_metrics_stay_fp32_under_bf16_mixed():
+    """Lightning runs test_step under autocast with bf16-mixed: the scores must not change with it
+    (torchmetrics' SSIM convolves, and autocast would run that in bf16)."""
+    datamodule = minimal_world(seed=0)
+    datamodule.setup()
+    scores = []
+    for autocast in (False, True):
+        evaluation = Evaluation(datamodule.seq_len, context=4, horizon=4)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            for batch in datamodule.test_dataloader():
+                evaluation.update(CopyLast(), batch)
+        scores.append(evaluation.compute()[0])
+    assert scores[1] == pytest.approx(scores[0], rel=1e-6)

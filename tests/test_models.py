@@ -10,7 +10,7 @@ from models.concat_prednet import ConcatPredNet
 from models.convlstm import ConvLSTMPredictor
 from models.copylast import CopyLast
 from models.prednet import PredNet
-from bench.task import PredictionTask
+from bench.task import PredictionTask, objective
 
 B, T, C, H, W, A = 3, 6, 1, 8, 12, 2
 
@@ -321,3 +321,33 @@ def test_prednet_step_follows_the_equations():
 def test_bad_settings_name_the_key(build, message):
     with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
         build()
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_bf16_mixed_keeps_the_clip_the_mix_and_the_readout_in_fp32(name):
+    """Under bf16-mixed (Lightning's torch.autocast(bfloat16)) the convolutions run in bf16, but the
+    prediction is fp32 and in [0, 1] exactly (satlu in bf16 could land a pixel off the clip), and
+    loss and predictions stay within bf16's rounding of fp32's; every gradient is finite."""
+    torch.manual_seed(0)
+    model = make(name)
+    frames, actions = inputs()
+    loss32, predictions32 = objective(model, frames, actions)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss16, predictions16 = objective(model, frames, actions)
+    assert predictions16.dtype == torch.float32 and loss16.dtype == torch.float32
+    assert predictions16.min() >= 0 and predictions16.max() <= 1
+    torch.testing.assert_close(predictions16, predictions32, atol=0.03, rtol=0)
+    assert abs(loss16.item() - loss32.item()) <= 0.03 * loss32.item()
+    if name != "copylast":
+        loss16.backward()
+        assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_afa_unit_mix_is_fp32_under_bf16_mixed():
+    """The weighted sum of the units (Eq. 5) is not left to autocast, which would run the einsum in bf16."""
+    torch.manual_seed(0)
+    model, action, units = make("afa"), torch.rand(B, A), torch.rand(B, 3, 4, H, W)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = model.mix_units(0, action, units)
+    assert mixed.dtype == torch.float32
+    torch.testing.assert_close(mixed, model.mix_units(0, action, units), atol=0.02, rtol=0)  # the MLP ran in bf16

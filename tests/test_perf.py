@@ -1,4 +1,5 @@
-"""bench.perf: the benchmark runs at a tiny size and writes valid JSON and Markdown (no time is asserted)."""
+"""bench.perf: the benchmark runs at a tiny size and writes valid JSON and Markdown (no time is
+asserted), and it times the models the harness builds."""
 
 from __future__ import annotations
 
@@ -8,7 +9,10 @@ import sys
 
 import pytest
 
-from bench import perf
+from bench.app import prepare
+from bench.perf.cli import parse
+from bench.perf.render import TARGETS
+from bench.perf.workloads import build, size_config
 
 
 def test_quick_benchmark_writes_valid_json(tmp_path):
@@ -20,31 +24,45 @@ def test_quick_benchmark_writes_valid_json(tmp_path):
     assert "errors" not in report, report.get("errors")
 
     meta = report["meta"]
-    assert meta["cores"] >= 1 and meta["torch"] and meta["torch_threads"] >= 1
+    assert meta["cores"] >= 1 and meta["torch"] and meta["torch_threads"] >= 1 and isinstance(meta["bf16"]["native"], bool)
     for key in ("load_start", "load_end", "duration_s"):
         assert meta[key] >= 0
-    assert report["matmul_peak"] and all(peak["gflop_per_s"] > 0 for peak in report["matmul_peak"])
+    peaks = report["matmul_peak"]
+    assert {peak["dtype"] for peak in peaks} == {"float32", "bfloat16"}
+    assert all(peak["min"] <= peak["gflop_per_s"] <= peak["max"] for peak in peaks)
 
-    [step] = report["train_step"]  # --quick: one model at the minimal size
-    assert (step["model"], step["size"], step["seq_len"]) == ("prednet", "minimal", 10)
-    assert step["step_s"] > 0 and step["seq_per_s"] > 0 and step["gflop_per_step"] > 0 and step["peak_fraction"] > 0
-    assert len(step["steps_s"]) == step["repeats"]
+    fp32, bf16 = report["train_step"]  # --quick: one model at the port's size, in both precisions
+    assert (fp32["model"], fp32["size"], fp32["seq_len"], fp32["precision"]) == ("prednet", "port", 10, "32-true")
+    assert bf16["precision"] == "bf16-mixed" and bf16["gflop_per_step"] == fp32["gflop_per_step"]  # the same operations
+    for step in (fp32, bf16):
+        assert step["step_s"] > 0 and step["seq_per_s"] > 0 and step["gflop_per_step"] > 0 and step["peak_fraction"] > 0
+        assert len(step["steps_s"]) == step["repeats"]
     assert [row["num_gu"] for row in report["afa_num_gu"]] == [1, 2]
-    assert report["afa_num_gu"][0]["relative"] == 1.0
+    assert report["afa_num_gu"][0]["relative"] == 1.0 and all(row["peak_fraction"] > 0 for row in report["afa_num_gu"])
     assert [row["seq_len"] for row in report["seq_len"]] == [5, 10]
     assert report["seq_len"][0]["gflop_per_step"] < report["seq_len"][1]["gflop_per_step"]
     [memory] = report["memory"]  # measured in a subprocess
     assert 0 < memory["rss_self_gb"] and 0 < memory["rss_children_gb"] < 3  # GB, a tiny training
     assert [row["world"] for row in report["generation"]] == ["linetracer", "push"]
     assert all(row["frames_per_s"] > 0 for row in report["generation"])
-    assert {target["target"] for target in report["targets"]} == set(perf.TARGETS)
+    assert {target["target"] for target in report["targets"]} == set(TARGETS)
 
     text = (tmp_path / "perf.md").read_text()
-    assert "## Training step" in text and "## Targets" in text
+    assert "## Training step" in text and "bf16-mixed against 32-true" in text and "## Targets" in text
     assert "Training step" in result.stdout  # the table is printed too
+
+
+@pytest.mark.parametrize("model", ["prednet", "afa", "concat", "convlstm", "convlstm_concat"])
+def test_harness_size_is_the_model_the_harness_builds(make_cfg, model):
+    """perf's `harness` size is composed from conf/, not restated: the same parameters as `python -m bench model=NAME`."""
+    _, harness_model = prepare(make_cfg([f"model={model}", "data.num_sequences={train: 32, val: 32, test: 32}"]))
+    perf_model, _ = build(size_config(model, "harness"))
+    assert sum(p.numel() for p in perf_model.parameters()) == sum(p.numel() for p in harness_model.parameters())
+    if model in ("prednet", "concat"):  # the port's size differs from the harness default, and says so
+        assert size_config(model, "port").model.r_stack_sizes == [16, 16] != list(size_config(model, "harness").model.r_stack_sizes)
 
 
 def test_unknown_model_is_refused():
     with pytest.raises(SystemExit) as error:
-        perf.parse(["--models", "prednet,vit"])
+        parse(["--models", "prednet,vit"])
     assert error.value.code == 2

@@ -20,23 +20,31 @@ BLANK = 1 / 96
 STEPS = 60  # Adam steps of batch 32 at the default lr; every model is below 0.75/96 by then
 
 
-def short_training(make_cfg, overrides: list[str]) -> float:
-    """test/mse after STEPS training steps through the harness's objective, on the real config."""
+TRAINED: dict[tuple, float] = {}  # (overrides, bf16) -> test/mse: the bf16 test reuses fp32's run
+
+
+def short_training(make_cfg, overrides: list[str], bf16: bool = False) -> float:
+    """test/mse after STEPS training steps through the harness's objective, on the real config;
+    `bf16`: every forward under torch.autocast(bfloat16), as lightning.Trainer(precision="bf16-mixed") runs it."""
+    if (tuple(overrides), bf16) in TRAINED:
+        return TRAINED[tuple(overrides), bf16]
     cfg = make_cfg([*overrides, "data.num_sequences.train=1920", "data.num_sequences.val=32", "data.num_sequences.test=128"])
     torch.manual_seed(0)
     datamodule, model = prepare(cfg)
     task = PredictionTask(model, instantiate(cfg.optim), None)
     optimizer = task.configure_optimizers()
     for batch in datamodule.train_dataloader():  # 60 batches
-        loss, _ = task.objective(batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss, _ = task.objective(batch)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
     evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon)
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         for batch in datamodule.test_dataloader():
             evaluation.update(model, batch)
-    return evaluation.compute()[0]["test/mse"]
+    TRAINED[tuple(overrides), bf16] = evaluation.compute()[0]["test/mse"]
+    return TRAINED[tuple(overrides), bf16]
 
 
 @pytest.mark.parametrize("model", ["prednet", "afa", "concat", "convlstm", "convlstm_concat"])
@@ -45,3 +53,10 @@ def test_every_trainable_model_beats_the_blank_frame(make_cfg, model):
     assert mse < 0.9 * BLANK, f"{model}: test/mse {mse:.5f} after {STEPS} steps, blank frame {BLANK:.5f}"
 
 
+
+
+@pytest.mark.parametrize("model", ["afa"])
+def test_bf16_mixed_learns_as_fp32_does(make_cfg, model):
+    """bf16-mixed trains to within 20% of fp32's test/mse after the same steps (and below the blank frame)."""
+    fp32, bf16 = (short_training(make_cfg, [f"model={model}"], bf16=bf16) for bf16 in (False, True))
+    assert bf16 < 0.9 * BLANK and abs(bf16 - fp32) < 0.2 * fp32, f"{model}: bf16 test/mse {bf16:.5f}, fp32 {fp32:.5f}"

@@ -84,7 +84,8 @@ class Evaluation(torch.nn.Module):
         target = frames[:, 1:]
         self.one_step.update(predictions[:, 1:], target)
         self.copylast.update(frames[:, :-1], target)
-        self.ssim.update(predictions[:, 1:].flatten(0, 1), target.flatten(0, 1))
+        with torch.autocast(frames.device.type, enabled=False):  # SSIM's convolutions in fp32 under bf16-mixed too
+            self.ssim.update(predictions[:, 1:].flatten(0, 1).float(), target.flatten(0, 1))
         for name, metric in self.subsets.items():
             metric.update(predictions[:, 1:], target, batch[f"subset/{name}"][:, 1:])
             self.subsets_copylast[name].update(frames[:, :-1], target, batch[f"subset/{name}"][:, 1:])

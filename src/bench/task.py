@@ -27,6 +27,14 @@ class NonFiniteLoss(FloatingPointError):
     pass
 
 
+def objective(model: nn.Module, frames: Tensor, actions: Tensor, extrap_start: int | None = None) -> tuple[Tensor, Tensor]:
+    """(training loss, predictions): the model's own loss if it has one, else pixel MSE over t >= 1."""
+    if hasattr(model, "loss"):
+        return model.loss(frames, actions, extrap_start)
+    predictions = model(frames, actions, extrap_start)
+    return F.mse_loss(predictions[:, 1:], frames[:, 1:]), predictions
+
+
 class PredictionTask(L.LightningModule):
     def __init__(self, model: nn.Module, optimizer: partial, evaluation: Evaluation, extrap_start: int | None = None, extrap_from_epoch: int = 0):
         super().__init__()
@@ -37,11 +45,7 @@ class PredictionTask(L.LightningModule):
         self.results: tuple[dict, dict] | None = None
 
     def objective(self, batch: dict[str, Tensor], extrap_start: int | None = None) -> tuple[Tensor, Tensor]:
-        frames, actions = batch["frames"], batch["actions"]
-        if hasattr(self.model, "loss"):
-            return self.model.loss(frames, actions, extrap_start)
-        predictions = self.model(frames, actions, extrap_start)
-        return F.mse_loss(predictions[:, 1:], frames[:, 1:]), predictions
+        return objective(self.model, batch["frames"], batch["actions"], extrap_start)
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         closed_loop = self.extrap_start is not None and self.current_epoch >= self.extrap_from_epoch

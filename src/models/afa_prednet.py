@@ -52,7 +52,7 @@ class AFAPredNet(PredNet):
         )
 
     def unit_weights(self, layer: int, action: Tensor) -> Tensor:
-        return GATES[self.gate](self.mlps[layer](action))
+        return GATES[self.gate](self.mlps[layer](action).float())  # the gate in fp32 under bf16-mixed
 
     def deviations(self) -> list[str]:
         """PredNet's, and where this model departs from Zhong et al. 2018 (Eq. 1-5)."""

@@ -112,7 +112,7 @@ class ConvLSTMPredictor(nn.Module):
         for layer in reversed(range(len(self.decoders))):
             up = F.interpolate(decoded, scale_factor=2, mode="nearest")
             decoded = F.relu(self.decoders[layer](channels_last(torch.cat([new_states[layer][0], up], dim=1))))
-        logits = self.readout(channels_last(decoded))
+        logits = self.readout(channels_last(decoded)).float()  # the readout in fp32 under bf16-mixed, as PredNet's satlu
         prediction = satlu(logits, self.pixel_max) if self.readout_kind == "clip" else torch.sigmoid(logits)
         return prediction, new_states
 

@@ -59,7 +59,11 @@ def satlu(x: Tensor, pixel_max: float) -> Tensor:
     and the model predicts a blank frame forever (measured: action-concat PredNet, 3 seeds of 3
     on the minimal world). Passed straight through, a clipped pixel still learns from its error
     E_0, and a blank pixel whose target is blank has no error, so nothing pushes it further down.
+
+    Computed in fp32 whatever the input (bf16 under bf16-mixed): in bf16, x + (clipped - x) is
+    not always `clipped` again, and the prediction could leave [0, pixel_max].
     """
+    x = x.float()
     clipped = x.clamp(0.0, pixel_max)
     return x + (clipped - x).detach()
 
@@ -170,7 +174,8 @@ class PredNet(nn.Module):
         weights = self.unit_weights(layer, action)  # [B, units]
         if weights is None:
             return units[:, 0]
-        return torch.einsum("bu,burhw->brhw", weights, units)
+        with torch.autocast(units.device.type, enabled=False):  # the weighted sum in fp32 under bf16-mixed too
+            return torch.einsum("bu,burhw->brhw", weights.float(), units.float())
 
     def step(self, frame: Tensor | None, action: Tensor, state: dict[str, list[Tensor]]) -> tuple[Tensor, dict, list[Tensor]]:
         """One time step: x_t and a_{t-1} in, (x̂_t, new state, per-layer mean errors) out.

@@ -1,0 +1,202 @@
+"""What bench.perf times: each model composed from conf/ at a named size, one training step of it
+(the harness's objective and optimizer, in fp32 or Lightning's bf16-mixed), and the matmul peak
+that the steps' GFLOP/s are read against."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from omegaconf import DictConfig
+
+from bench.app import config_dir
+from bench.task import objective
+
+MODELS = ("prednet", "afa", "concat", "convlstm", "convlstm_concat")  # copy-last has nothing to train
+DEFAULT_MODELS = ("prednet", "afa", "concat", "convlstm")  # convlstm_concat costs what convlstm does
+PRECISIONS = ("32-true", "bf16-mixed")  # lightning.Trainer(precision=...)
+
+# Each size is `python -m bench model=NAME data=minimal` with these overrides: `data` for every
+# model, `prednet` for the PredNet family (prednet, afa, concat), `convlstm` for the ConvLSTMs,
+# whose hidden sizes are PredNet's R stack sizes.
+SIZES = {
+    "port": {
+        "about": "the port's minimal config (zcrwind/PredNet_pytorch, for side-by-side ratios): 1x8x12, stacks 1/16, R 16/16, batch 32, T 10",
+        "data": [], "prednet": ["model.r_stack_sizes=[16,16]"], "convlstm": ["model.hidden_sizes=[16,16]"],
+        "warmup": 3, "repeats": 10,
+    },
+    "harness": {
+        "about": "the harness default: data=minimal and each model's conf/model/ as it is (prednet R 24/24, afa 2 x 16/16, convlstm 28/28)",
+        "data": [], "prednet": [], "convlstm": [],
+        "warmup": 3, "repeats": 10,
+    },
+    "64": {
+        "about": "a 64 x 64 grey world with 3 layers: stacks 1/16/32, R 16/16/32, batch 8",
+        "data": ["data.height=64", "data.width=64", "data.batch_size=8"],
+        "prednet": ["model.stack_sizes=[1,16,32]", "model.r_stack_sizes=[16,16,32]"], "convlstm": ["model.hidden_sizes=[16,16,32]"],
+        "warmup": 2, "repeats": 5,
+    },
+    "kitti": {
+        "about": "Lotter et al.'s KITTI configuration: 3x128x160, stacks and R 3/48/96/192, batch 4",
+        "data": ["data.height=128", "data.width=160", "data.batch_size=4"],
+        "prednet": ["model.stack_sizes=[3,48,96,192]", "model.r_stack_sizes=[3,48,96,192]"],
+        "convlstm": ["model.channels=3", "model.hidden_sizes=[3,48,96,192]"],
+        "warmup": 1, "repeats": 2,
+    },
+}  # fmt: skip
+ACTION_DIM = 2  # the minimal world's two actions
+
+
+def load() -> float:
+    return os.getloadavg()[0]
+
+
+def log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def median(values: list[float]) -> float:
+    return float(statistics.median(values))
+
+
+@functools.cache
+def compose_config(overrides: tuple[str, ...]) -> DictConfig:
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def size_config(name: str, size: str, settings: tuple[str, ...] = (), batch: int | None = None) -> DictConfig:
+    """The composed config of `model=NAME` at SIZES[size], with `settings` (e.g. model.num_gu=4) last."""
+    spec = SIZES[size]
+    base = (f"model={name}", "data=minimal", *spec["data"], *([f"data.batch_size={batch}"] if batch else []))
+    model = compose_config(base).model
+    family = "prednet" if "stack_sizes" in model else "convlstm" if "hidden_sizes" in model else None
+    return compose_config((*base, *(spec[family] if family else []), *settings))
+
+
+def build(cfg: DictConfig) -> tuple[torch.nn.Module, torch.optim.Optimizer]:
+    model = instantiate(cfg.model, action_dim=ACTION_DIM)
+    return model, instantiate(cfg.optim)(model.parameters())
+
+
+def frame_shape(cfg: DictConfig, model) -> tuple[int, int, int]:
+    return model.channels, cfg.data.height, cfg.data.width
+
+
+def make_batch(cfg: DictConfig, model, seq_len: int | None = None, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Frames in [0, 1] and one-hot actions at the config's shapes; the content does not change the cost."""
+    generator = torch.Generator().manual_seed(seed)
+    steps, batch = seq_len or cfg.data.seq_len, cfg.data.batch_size
+    frames = torch.rand(batch, steps, *frame_shape(cfg, model), generator=generator)
+    actions = F.one_hot(torch.randint(ACTION_DIM, (batch, steps), generator=generator), ACTION_DIM).float()
+    return frames, actions
+
+
+def precision_context(precision: str):
+    """The forward's context under lightning.Trainer(precision=...): autocast for bf16-mixed."""
+    if precision == "32-true":
+        return contextlib.nullcontext()
+    from lightning.pytorch.plugins.precision import MixedPrecision
+
+    return MixedPrecision(precision, "cpu").forward_context()
+
+
+def train_step(model, optimizer, frames, actions, precision: str = "32-true") -> None:
+    """As Lightning's automatic optimization does it: zero_grad, forward in the precision's
+    context, backward and step outside it."""
+    optimizer.zero_grad(set_to_none=True)
+    with precision_context(precision):
+        loss, _ = objective(model, frames, actions)
+    loss.backward()
+    optimizer.step()
+
+
+def count_flops(model, optimizer, frames, actions, precision: str) -> int:
+    """FLOPs of one training step (forward + backward; the optimizer does no matmul/conv)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        train_step(model, optimizer, frames, actions, precision)
+    return counter.get_total_flops()
+
+
+def time_training(name: str, size: str, warmup: int, repeats: int, precision: str = "32-true", settings: tuple[str, ...] = (),
+                  batch: int | None = None, seq_len: int | None = None, seed: int = 0) -> dict:  # fmt: skip
+    """Median wall and CPU seconds of a training step, after `warmup` steps (the first FLOP-counted)."""
+    cfg = size_config(name, size, settings, batch)
+    torch.manual_seed(seed)
+    model, optimizer = build(cfg)
+    frames, actions = make_batch(cfg, model, seq_len, seed)
+    load_start = load()
+    flops = count_flops(model, optimizer, frames, actions, precision)
+    for _ in range(warmup - 1):
+        train_step(model, optimizer, frames, actions, precision)
+    walls, cpus = [], []
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        train_step(model, optimizer, frames, actions, precision)
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    step = median(walls)
+    return {
+        "model": name, "size": size, "precision": precision, "settings": list(settings),
+        "batch": frames.shape[0], "seq_len": frames.shape[1], "frame": "x".join(map(str, frames.shape[2:])),
+        "params": sum(p.numel() for p in model.parameters()),
+        "warmup": warmup, "repeats": repeats,
+        "step_s": step, "step_min_s": min(walls), "steps_s": walls,
+        "cpu_s": median(cpus), "cpu_per_wall": median(cpus) / step,
+        "seq_per_s": frames.shape[0] / step,
+        "gflop_per_step": flops / 1e9, "gflop_per_s": flops / 1e9 / step,
+        "load_start": load_start, "load_end": load(),
+    }  # fmt: skip
+
+
+def matmul_peak(n: int = 2048, samples: int = 9, dtype: str = "float32") -> dict:
+    """torch.mm GFLOP/s at n^3: the median of `samples` products taken one after another, after
+    two warm-up ones, with their spread. The median is the peak: on a machine whose products
+    scatter by 2x within seconds, the fastest is an outlier that no step time can be held to."""
+    generator = torch.Generator().manual_seed(0)
+    a = torch.randn(n, n, generator=generator).to(getattr(torch, dtype))
+    b = torch.randn(n, n, generator=generator).to(a.dtype)
+    out = torch.empty(n, n, dtype=a.dtype)
+    rates = []
+    for i in range(samples + 2):
+        start = time.perf_counter()
+        torch.mm(a, b, out=out)
+        if i >= 2:
+            rates.append(2 * n**3 / (time.perf_counter() - start) / 1e9)
+    quartiles = statistics.quantiles(rates, n=4) if len(rates) > 1 else rates * 3
+    return {
+        "n": n, "dtype": dtype, "samples": samples, "gflop_per_s": median(rates),
+        "min": min(rates), "max": max(rates), "q1": quartiles[0], "q3": quartiles[2], "load": load(),
+    }  # fmt: skip
+
+
+PEAK_DTYPE = {"32-true": "float32", "bf16-mixed": "bfloat16"}  # what a precision's convolutions run in
+
+
+def cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def bf16_support() -> dict:
+    """Whether this CPU computes bf16 natively: AMX (amx_bf16) or AVX512-BF16 (avx512_bf16).
+    Without either, oneDNN emulates bf16 in fp32 and bf16-mixed only adds conversions."""
+    flags = sorted(cpu_flags() & {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f"})
+    return {"native": bool({"amx_bf16", "avx512_bf16"} & set(flags)), "flags": flags}
