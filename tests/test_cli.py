@@ -86,20 +86,14 @@ def test_afa_run_logs_everything(workdir):
 
 def test_trainer_arguments_need_no_plus_and_max_steps_ends_with_a_validation(workdir):
     """trainer.max_steps (not in default.yaml) is a key; a run it stops mid-epoch still validates,
-    so the evaluated weights are best.ckpt at that step. Without a terminal: one line per epoch."""
+    so the evaluated weights are best.ckpt at that step. trainer.precision=bf16-mixed trains and
+    scores (the metrics in fp32)."""
     quick = [arg for arg in QUICK if "limit_train_batches" not in arg]
-    result = run_cli([*quick, "trainer.max_steps=3", "trainer.max_epochs=2"], workdir)
+    result = run_cli([*quick, "trainer.max_steps=3", "trainer.max_epochs=2", "trainer.precision=bf16-mixed"], workdir)
     assert result.returncode == 0, result.stderr[-3000:]
     _, run = only_run(workdir)
-    assert run.data.params["trainer.max_steps"] == "3"
+    assert run.data.params["trainer.max_steps"] == "3" and run.data.params["trainer.precision"] == "bf16-mixed"
     assert run.data.tags["evaluated_checkpoint"].startswith("best.ckpt (step 3, val/loss ")
-
-
-def test_bf16_mixed_run_logs_its_precision_and_fp32_scores(workdir):
-    result = run_cli([*QUICK, "trainer.precision=bf16-mixed"], workdir)
-    assert result.returncode == 0, result.stderr[-3000:]
-    _, run = only_run(workdir)
-    assert run.data.params["trainer.precision"] == "bf16-mixed"
     metrics = run.data.metrics
     assert 0 < metrics["test/mse"] < 1 and 0 < metrics["test/ssim"] <= 1 and metrics["baseline/copylast_mse"] > 0
 

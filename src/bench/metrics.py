@@ -14,7 +14,7 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.image import StructuralSimilarityIndexMeasure
 
-from models.prednet import CLOSED_LOOP_MODES
+from models.prednet import CLOSED_LOOP_MODES, autocast_off
 
 SSIM_WINDOW = {"gaussian_kernel": True, "kernel_size": 11, "sigma": 1.5, "data_range": 1.0}
 
@@ -84,7 +84,7 @@ class Evaluation(torch.nn.Module):
         target = frames[:, 1:]
         self.one_step.update(predictions[:, 1:], target)
         self.copylast.update(frames[:, :-1], target)
-        with torch.autocast(frames.device.type, enabled=False):  # SSIM's convolutions in fp32 under bf16-mixed too
+        with autocast_off(frames.device.type):  # SSIM's convolutions in fp32 under bf16-mixed too
             self.ssim.update(predictions[:, 1:].flatten(0, 1).float(), target.flatten(0, 1))
         for name, metric in self.subsets.items():
             metric.update(predictions[:, 1:], target, batch[f"subset/{name}"][:, 1:])

@@ -26,6 +26,8 @@ action used for x̂_t is a_{t-1}: the command that produced x_t from x_{t-1}.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -37,6 +39,12 @@ CLOSED_LOOP_MODES = ("lotter", "zero_error")  # see PredNet.run
 def hard_sigmoid(x: Tensor) -> Tensor:
     """Keras' hard sigmoid, as in the reference PredNet: clip(0.2 x + 0.5, 0, 1)."""
     return (0.2 * x + 0.5).clamp(0.0, 1.0)
+
+
+def autocast_off(device_type: str):
+    """A region that stays in fp32 under bf16-mixed (torch.autocast disabled there); a no-op on a
+    device autocast does not know (the meta device of the device tests)."""
+    return torch.autocast(device_type, enabled=False) if torch.amp.is_autocast_available(device_type) else contextlib.nullcontext()
 
 
 def channels_last(x: Tensor) -> Tensor:
@@ -174,7 +182,7 @@ class PredNet(nn.Module):
         weights = self.unit_weights(layer, action)  # [B, units]
         if weights is None:
             return units[:, 0]
-        with torch.autocast(units.device.type, enabled=False):  # the weighted sum in fp32 under bf16-mixed too
+        with autocast_off(units.device.type):  # the weighted sum in fp32 under bf16-mixed too
             return torch.einsum("bu,burhw->brhw", weights.float(), units.float())
 
     def step(self, frame: Tensor | None, action: Tensor, state: dict[str, list[Tensor]]) -> tuple[Tensor, dict, list[Tensor]]:

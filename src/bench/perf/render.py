@@ -78,7 +78,8 @@ def header(report: dict) -> list[str]:
             "under a similar load, or rerun with `--threads 1` and compare CPU s/step.",
             "",
         ]
-    lines += ["Sizes: " + "; ".join(f"`{name}`: {spec['about']}" for name, spec in SIZES.items() if name in meta["sizes"]) + ".", ""]
+    batch = f" Batch {meta['batch']} at every size (--batch)." if meta.get("batch") else ""
+    lines += ["Sizes: " + "; ".join(f"`{name}`: {spec['about']}" for name, spec in SIZES.items() if name in meta["sizes"]) + "." + batch, ""]
     return lines
 
 
