@@ -12,7 +12,7 @@ import pytest
 from bench.app import prepare
 from bench.perf.cli import parse
 from bench.perf.render import TARGETS
-from bench.perf.workloads import build, size_config
+from bench.perf.workloads import SIZES, build, size_config
 
 
 def test_quick_benchmark_writes_valid_json(tmp_path):
@@ -60,6 +60,9 @@ def test_harness_size_is_the_model_the_harness_builds(make_cfg, model):
     assert sum(p.numel() for p in perf_model.parameters()) == sum(p.numel() for p in harness_model.parameters())
     if model in ("prednet", "concat"):  # the port's size differs from the harness default, and says so
         assert size_config(model, "port").model.r_stack_sizes == [16, 16] != list(size_config(model, "harness").model.r_stack_sizes)
+    for size in SIZES:  # every size composes into a model that builds (3 and 4 layers need their own loss weights)
+        built, _ = build(size_config(model, size))
+        assert len(built.cells) == len(size_config(model, size).model.get("stack_sizes", size_config(model, size).model.get("hidden_sizes")))
 
 
 def test_unknown_model_is_refused():

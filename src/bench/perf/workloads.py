@@ -26,8 +26,8 @@ DEFAULT_MODELS = ("prednet", "afa", "concat", "convlstm")  # convlstm_concat cos
 PRECISIONS = ("32-true", "bf16-mixed")  # lightning.Trainer(precision=...)
 
 # Each size is `python -m bench model=NAME data=minimal` with these overrides: `data` for every
-# model, `prednet` for the PredNet family (prednet, afa, concat), `convlstm` for the ConvLSTMs,
-# whose hidden sizes are PredNet's R stack sizes.
+# model, `prednet` for the PredNet family (prednet, afa, concat; the loss on layer 0, L_0, at
+# every depth), `convlstm` for the ConvLSTMs, whose hidden sizes are PredNet's R stack sizes.
 SIZES = {
     "port": {
         "about": "the port's minimal config (zcrwind/PredNet_pytorch, for side-by-side ratios): 1x8x12, stacks 1/16, R 16/16, batch 32, T 10",
@@ -42,13 +42,14 @@ SIZES = {
     "64": {
         "about": "a 64 x 64 grey world with 3 layers: stacks 1/16/32, R 16/16/32, batch 8",
         "data": ["data.height=64", "data.width=64", "data.batch_size=8"],
-        "prednet": ["model.stack_sizes=[1,16,32]", "model.r_stack_sizes=[16,16,32]"], "convlstm": ["model.hidden_sizes=[16,16,32]"],
+        "prednet": ["model.stack_sizes=[1,16,32]", "model.r_stack_sizes=[16,16,32]", "model.layer_loss_weights=[1,0,0]"],
+        "convlstm": ["model.hidden_sizes=[16,16,32]"],
         "warmup": 2, "repeats": 5,
     },
     "kitti": {
         "about": "Lotter et al.'s KITTI configuration: 3x128x160, stacks and R 3/48/96/192, batch 4",
         "data": ["data.height=128", "data.width=160", "data.batch_size=4"],
-        "prednet": ["model.stack_sizes=[3,48,96,192]", "model.r_stack_sizes=[3,48,96,192]"],
+        "prednet": ["model.stack_sizes=[3,48,96,192]", "model.r_stack_sizes=[3,48,96,192]", "model.layer_loss_weights=[1,0,0,0]"],
         "convlstm": ["model.channels=3", "model.hidden_sizes=[3,48,96,192]"],
         "warmup": 1, "repeats": 2,
     },
