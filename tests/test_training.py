@@ -53,8 +53,6 @@ def test_every_trainable_model_beats_the_blank_frame(make_cfg, model):
     assert mse < 0.9 * BLANK, f"{model}: test/mse {mse:.5f} after {STEPS} steps, blank frame {BLANK:.5f}"
 
 
-
-
 @pytest.mark.parametrize("model", ["afa"])
 def test_bf16_mixed_learns_as_fp32_does(make_cfg, model):
     """bf16-mixed trains to within 20% of fp32's test/mse after the same steps (and below the blank frame)."""

@@ -16,23 +16,13 @@ import bench.perf
 from bench.perf import harness, sections
 from bench.perf.children import child_step
 from bench.perf.render import evaluate_targets, markdown
-from bench.perf.workloads import DEFAULT_MODELS, MODELS, PRECISIONS, SIZES, bf16_support, load, log
+from bench.perf.workloads import DEFAULT_MODELS, MODELS, PRECISIONS, SIZES, bf16_support, cpuinfo, load, log
 
 RUNNERS = {  # in this order: memory reuses the steps' subprocess rows
     "steps": sections.section_steps, "num_gu": sections.section_num_gu, "seq_len": sections.section_seq_len,
     "memory": sections.section_memory, "generation": sections.section_generation,
     "harness": harness.section_harness, "sweep": harness.section_sweep,
 }  # fmt: skip
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
@@ -95,7 +85,7 @@ def main(argv: list[str] | None = None) -> dict | None:
         "meta": {
             "started": time.strftime("%Y-%m-%d %H:%M:%S %z", time.localtime(started)),
             "command": "python -m bench.perf " + " ".join(sys.argv[1:] if argv is None else argv),
-            "cores": os.cpu_count(), "cpu": cpu_name(), "bf16": bf16_support(),
+            "cores": os.cpu_count(), "cpu": cpuinfo("model name") or platform.processor() or "unknown CPU", "bf16": bf16_support(),
             "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "platform": platform.platform(),
             "load_start": load(), "loadavg_start": list(os.getloadavg()),

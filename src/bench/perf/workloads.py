@@ -89,15 +89,11 @@ def build(cfg: DictConfig) -> tuple[torch.nn.Module, torch.optim.Optimizer]:
     return model, instantiate(cfg.optim)(model.parameters())
 
 
-def frame_shape(cfg: DictConfig, model) -> tuple[int, int, int]:
-    return model.channels, cfg.data.height, cfg.data.width
-
-
 def make_batch(cfg: DictConfig, model, seq_len: int | None = None, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """Frames in [0, 1] and one-hot actions at the config's shapes; the content does not change the cost."""
     generator = torch.Generator().manual_seed(seed)
     steps, batch = seq_len or cfg.data.seq_len, cfg.data.batch_size
-    frames = torch.rand(batch, steps, *frame_shape(cfg, model), generator=generator)
+    frames = torch.rand(batch, steps, model.channels, cfg.data.height, cfg.data.width, generator=generator)
     actions = F.one_hot(torch.randint(ACTION_DIM, (batch, steps), generator=generator), ACTION_DIM).float()
     return frames, actions
 
@@ -186,18 +182,19 @@ def matmul_peak(n: int = 2048, samples: int = 9, dtype: str = "float32") -> dict
 PEAK_DTYPE = {"32-true": "float32", "bf16-mixed": "bfloat16"}  # what a precision's convolutions run in
 
 
-def cpu_flags() -> set[str]:
+def cpuinfo(field: str) -> str:
+    """The first `field` line of /proc/cpuinfo ("model name", "flags"), or "" where there is none."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
+            if line.startswith(field):
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return set()
+    return ""
 
 
 def bf16_support() -> dict:
     """Whether this CPU computes bf16 natively: AMX (amx_bf16) or AVX512-BF16 (avx512_bf16).
     Without either, oneDNN emulates bf16 in fp32 and bf16-mixed only adds conversions."""
-    flags = sorted(cpu_flags() & {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f"})
+    flags = sorted(set(cpuinfo("flags").split()) & {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f"})
     return {"native": bool({"amx_bf16", "avx512_bf16"} & set(flags)), "flags": flags}
