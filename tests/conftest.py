@@ -1,10 +1,20 @@
-"""Shared fixtures: real configs composed from conf/, runs in a temporary working directory."""
+"""Shared fixtures: real configs composed from conf/, runs in a temporary working directory, and the
+services several test files use (a throwaway PostgreSQL cluster and `mlflow server` on loopback)."""
 
 from __future__ import annotations
 
+import glob
+import json
 import os
+import shutil
+import signal
+import socket
 import subprocess
 import sys
+import tempfile
+import time
+import urllib.parse
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -61,3 +71,138 @@ def assert_same(left: dict, right: dict) -> None:
     assert left.keys() == right.keys()
     for key in left:
         assert torch.equal(left[key], right[key]), key
+
+
+REQUIRED = os.environ.get("BENCH_REQUIRE_SERVICES") == "1"
+SECRET = "s3cret-not-for-params"
+
+
+def unavailable(reason: str):
+    if REQUIRED:
+        pytest.fail(f"BENCH_REQUIRE_SERVICES=1 but {reason}")
+    pytest.skip(reason)
+
+
+def postgres_bin() -> Path | None:
+    """The folder holding initdb and pg_ctl: BENCH_PG_BIN, PATH, or Debian's /usr/lib/postgresql/N/bin."""
+    candidates = [os.environ.get("BENCH_PG_BIN"), os.path.dirname(shutil.which("initdb") or "")]
+    candidates += sorted(glob.glob("/usr/lib/postgresql/*/bin"), key=lambda path: int(Path(path).parent.name), reverse=True)
+    for folder in filter(None, candidates):
+        if all((Path(folder) / name).is_file() for name in ("initdb", "pg_ctl", "postgres")):
+            return Path(folder)
+    return None
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    """A PostgreSQL cluster in a temporary folder on a free loopback port: its mlflow database's URI.
+    PostgreSQL refuses to run as root; as root it runs as BENCH_PG_USER (default `nobody`)."""
+    folder_bin = postgres_bin()
+    if folder_bin is None:
+        unavailable("PostgreSQL is not installed (no initdb/pg_ctl on PATH or in /usr/lib/postgresql/*/bin): apt-get install -y postgresql, or run .ci/services.sh")
+    try:
+        import psycopg
+    except ImportError:
+        unavailable("psycopg is not installed: pip install -e '.[server]'")
+    folder = Path(tempfile.mkdtemp(prefix="bench-pg-"))
+    as_user: list[str] = []
+    if os.geteuid() == 0:
+        user = os.environ.get("BENCH_PG_USER", "nobody")
+        shutil.chown(folder, user)
+        as_user = ["runuser", "-u", user, "--"]
+    port, data = free_port(), folder / "data"
+
+    def pg(*args, timeout=120):
+        return subprocess.run([*as_user, *args], cwd=folder, capture_output=True, text=True, timeout=timeout, check=True)
+
+    try:
+        pg(str(folder_bin / "initdb"), "-D", str(data), "-U", "bench", "-A", "trust", "-E", "UTF8", "--no-sync")
+        options = f"-p {port} -k {folder} -c listen_addresses=127.0.0.1 -c fsync=off -c full_page_writes=off"
+        pg(str(folder_bin / "pg_ctl"), "-D", str(data), "-o", options, "-l", str(folder / "postgres.log"), "-w", "-t", "60", "start")
+    except subprocess.CalledProcessError as error:
+        shutil.rmtree(folder, ignore_errors=True)
+        unavailable(f"PostgreSQL would not start: {error.stderr.strip()[-500:]}")
+    try:
+        with psycopg.connect(f"postgresql://bench@127.0.0.1:{port}/postgres", autocommit=True) as connection:
+            connection.execute("CREATE DATABASE mlflow")
+        yield f"postgresql://bench@127.0.0.1:{port}/mlflow"
+    finally:
+        subprocess.run([*as_user, str(folder_bin / "pg_ctl"), "-D", str(data), "-m", "immediate", "-w", "stop"], cwd=folder, capture_output=True, timeout=60)
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def server(postgres, tmp_path_factory):
+    """`mlflow server` on PostgreSQL, listening on loopback, artifacts proxied to a folder: (url, artifacts)."""
+    folder = tmp_path_factory.mktemp("mlflow-server")
+    artifacts, port = folder / "artifacts", free_port()
+    command = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", postgres, "--artifacts-destination", str(artifacts)]
+    command += ["--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
+    log = open(folder / "server.log", "w")
+    process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 180  # the first start creates the schema: ~30 s here, not a fixed sleep
+        while True:
+            try:
+                urllib.request.urlopen(url + "/health", timeout=2).close()
+                break
+            except OSError:
+                if process.poll() is not None or time.monotonic() > deadline:
+                    pytest.fail(f"mlflow server did not come up: {(folder / 'server.log').read_text()[-3000:]}")
+                time.sleep(0.5)
+        yield url, artifacts
+    finally:
+        os.killpg(process.pid, signal.SIGTERM)  # the server and its workers; its data is thrown away
+        try:
+            process.wait(timeout=3)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=10)
+        log.close()
+
+
+def rest(url: str, endpoint: str, body: dict | None = None, **query) -> dict:
+    """One call to MLflow's REST API (GET with a query, or POST with a JSON body)."""
+    address = f"{url}/api/2.0/mlflow/{endpoint}" + (f"?{urllib.parse.urlencode(query)}" if query else "")
+    data = None if body is None else json.dumps(body).encode()
+    request = urllib.request.Request(address, data=data, headers={"Content-Type": "application/json"})
+    with urllib.request.urlopen(request, timeout=30) as response:
+        return json.load(response)
+
+
+def sweep_on_server(url: str, stdout: str, expected: int, artifacts: Path | None = None) -> tuple[str, list[dict]]:
+    """The sweep a CLI run printed, as the server has it: (sweep id, its job runs). Checks the parent
+    run, each job's parent link, its tracking.uri param, that no credential reached a param or tag,
+    and, with `artifacts` (the server's --artifacts-destination), each FINISHED run's curves and
+    artifacts, which went through the server and to no local file."""
+    sweep_id = next(line.split()[1].rstrip(":") for line in stdout.splitlines() if line.startswith("sweep "))
+    experiment = rest(url, "experiments/get-by-name", experiment_name="bench")["experiment"]["experiment_id"]
+    runs = rest(url, "runs/search", {"experiment_ids": [experiment], "filter": f"tags.sweep_id = '{sweep_id}'"})["runs"]
+    tags = {run["info"]["run_id"]: {tag["key"]: tag["value"] for tag in run["data"].get("tags", [])} for run in runs}
+    (parent,) = [run for run in runs if tags[run["info"]["run_id"]].get("sweep_parent") == "true"]
+    jobs = [run for run in runs if run is not parent]
+    assert len(jobs) == expected, [tags[run["info"]["run_id"]] for run in jobs]
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        cfg = compose(config_name="config")
+    steps, horizon = list(range(1, cfg.data.seq_len)), list(range(1, cfg.eval.horizon + 1))
+    for run in jobs:
+        run_id = run["info"]["run_id"]
+        run["data"]["params"] = params = {param["key"]: param["value"] for param in run["data"]["params"]}
+        assert tags[run_id]["mlflow.parentRunId"] == parent["info"]["run_id"] and params["tracking.uri"] == url
+        assert not [key for key, value in {**params, **tags[run_id]}.items() if SECRET in value], "a credential reached MLflow"
+        if artifacts is None or run["info"]["status"] != "FINISHED":
+            continue
+        curve = rest(url, "metrics/get-history", run_id=run_id, metric_key="test/mse_t")["metrics"]
+        assert sorted(point["step"] for point in curve) == steps
+        assert sorted(point["step"] for point in rest(url, "metrics/get-history", run_id=run_id, metric_key="rollout/mse_h")["metrics"]) == horizon
+        listed = {item["path"] for item in rest(url, "artifacts/list", run_id=run_id, path="curves")["files"]}
+        assert "curves/mse_t.csv" in listed
+        assert (artifacts / experiment / run_id / "artifacts" / "curves" / "mse_t.csv").is_file()
+    return sweep_id, jobs

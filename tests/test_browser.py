@@ -20,8 +20,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench.tracking import ui_url
-from conftest import QUICK, run_cli
-from test_server import free_port, unavailable
+from conftest import QUICK, free_port, run_cli, unavailable
 
 SHOTS = os.environ.get("BENCH_SCREENSHOTS")  # a folder: each UI test also saves its page there as PNG
 REPORTS = sorted((Path(__file__).resolve().parents[1] / "reports").glob("*/report.html"))

@@ -1,6 +1,7 @@
 """A shared MLflow server on PostgreSQL, for real: a throwaway PostgreSQL cluster and `mlflow server`
-on loopback, a parallel sweep with tracking=server, and every run and curve checked through
-MLflow's REST API (not through the client the harness used to write them).
+on loopback (conftest's fixtures, shared with tests/test_clusters.py), a parallel sweep with
+tracking=server, and every run and curve checked through MLflow's REST API (not through the client
+the harness used to write them).
 
 Needs PostgreSQL's binaries (initdb, pg_ctl: Debian's `postgresql` package, which .ci/services.sh
 installs) and psycopg (`.[server]`, also in `.[test]`). Without them the tests are skipped with the
@@ -9,18 +10,11 @@ reason, unless BENCH_REQUIRE_SERVICES=1 (set by .ci/run): then they fail.
 
 from __future__ import annotations
 
-import glob
-import json
 import os
 import shutil
-import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
-import urllib.parse
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -28,111 +22,9 @@ import pytest
 from bench.app import config_dir
 from bench.errors import ConfigError
 from bench.tracking import check_uri
-from conftest import QUICK, run_cli
+from conftest import QUICK, SECRET, free_port, rest, run_cli, sweep_on_server
 
-REQUIRED = os.environ.get("BENCH_REQUIRE_SERVICES") == "1"
-SECRET = "s3cret-not-for-params"
 JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
-
-
-def unavailable(reason: str):
-    if REQUIRED:
-        pytest.fail(f"BENCH_REQUIRE_SERVICES=1 but {reason}")
-    pytest.skip(reason)
-
-
-def postgres_bin() -> Path | None:
-    """The folder holding initdb and pg_ctl: BENCH_PG_BIN, PATH, or Debian's /usr/lib/postgresql/N/bin."""
-    candidates = [os.environ.get("BENCH_PG_BIN"), os.path.dirname(shutil.which("initdb") or "")]
-    candidates += sorted(glob.glob("/usr/lib/postgresql/*/bin"), key=lambda path: int(Path(path).parent.name), reverse=True)
-    for folder in filter(None, candidates):
-        if all((Path(folder) / name).is_file() for name in ("initdb", "pg_ctl", "postgres")):
-            return Path(folder)
-    return None
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def postgres():
-    """A PostgreSQL cluster in a temporary folder on a free loopback port: its mlflow database's URI.
-    PostgreSQL refuses to run as root; as root it runs as BENCH_PG_USER (default `nobody`)."""
-    folder_bin = postgres_bin()
-    if folder_bin is None:
-        unavailable("PostgreSQL is not installed (no initdb/pg_ctl on PATH or in /usr/lib/postgresql/*/bin): apt-get install -y postgresql, or run .ci/services.sh")
-    try:
-        import psycopg
-    except ImportError:
-        unavailable("psycopg is not installed: pip install -e '.[server]'")
-    folder = Path(tempfile.mkdtemp(prefix="bench-pg-"))
-    as_user: list[str] = []
-    if os.geteuid() == 0:
-        user = os.environ.get("BENCH_PG_USER", "nobody")
-        shutil.chown(folder, user)
-        as_user = ["runuser", "-u", user, "--"]
-    port, data = free_port(), folder / "data"
-
-    def pg(*args, timeout=120):
-        return subprocess.run([*as_user, *args], cwd=folder, capture_output=True, text=True, timeout=timeout, check=True)
-
-    try:
-        pg(str(folder_bin / "initdb"), "-D", str(data), "-U", "bench", "-A", "trust", "-E", "UTF8", "--no-sync")
-        options = f"-p {port} -k {folder} -c listen_addresses=127.0.0.1 -c fsync=off -c full_page_writes=off"
-        pg(str(folder_bin / "pg_ctl"), "-D", str(data), "-o", options, "-l", str(folder / "postgres.log"), "-w", "-t", "60", "start")
-    except subprocess.CalledProcessError as error:
-        shutil.rmtree(folder, ignore_errors=True)
-        unavailable(f"PostgreSQL would not start: {error.stderr.strip()[-500:]}")
-    try:
-        with psycopg.connect(f"postgresql://bench@127.0.0.1:{port}/postgres", autocommit=True) as connection:
-            connection.execute("CREATE DATABASE mlflow")
-        yield f"postgresql://bench@127.0.0.1:{port}/mlflow"
-    finally:
-        subprocess.run([*as_user, str(folder_bin / "pg_ctl"), "-D", str(data), "-m", "immediate", "-w", "stop"], cwd=folder, capture_output=True, timeout=60)
-        shutil.rmtree(folder, ignore_errors=True)
-
-
-@pytest.fixture(scope="module")
-def server(postgres, tmp_path_factory):
-    """`mlflow server` on PostgreSQL, listening on loopback, artifacts proxied to a folder: (url, artifacts)."""
-    folder = tmp_path_factory.mktemp("mlflow-server")
-    artifacts, port = folder / "artifacts", free_port()
-    command = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", postgres, "--artifacts-destination", str(artifacts)]
-    command += ["--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
-    log = open(folder / "server.log", "w")
-    process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 180  # the first start creates the schema: ~30 s here, not a fixed sleep
-        while True:
-            try:
-                urllib.request.urlopen(url + "/health", timeout=2).close()
-                break
-            except OSError:
-                if process.poll() is not None or time.monotonic() > deadline:
-                    pytest.fail(f"mlflow server did not come up: {(folder / 'server.log').read_text()[-3000:]}")
-                time.sleep(0.5)
-        yield url, artifacts
-    finally:
-        os.killpg(process.pid, signal.SIGTERM)  # the server and its workers; its data is thrown away
-        try:
-            process.wait(timeout=3)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=10)
-        log.close()
-
-
-def rest(url: str, endpoint: str, body: dict | None = None, **query) -> dict:
-    """One call to MLflow's REST API (GET with a query, or POST with a JSON body)."""
-    address = f"{url}/api/2.0/mlflow/{endpoint}" + (f"?{urllib.parse.urlencode(query)}" if query else "")
-    data = None if body is None else json.dumps(body).encode()
-    request = urllib.request.Request(address, data=data, headers={"Content-Type": "application/json"})
-    with urllib.request.urlopen(request, timeout=30) as response:
-        return json.load(response)
 
 
 @pytest.fixture(scope="module")
@@ -147,33 +39,13 @@ def server_sweep(server, tmp_path_factory):
     return workdir, result, time.perf_counter() - started
 
 
-def test_parallel_sweep_reaches_the_server(server, server_sweep, make_cfg):
+def test_parallel_sweep_reaches_the_server(server, server_sweep):
     url, artifacts = server
     workdir, result, seconds = server_sweep
     assert result.returncode == 0, result.stderr[-3000:]
     print(f"server sweep: 2 jobs in {seconds:.1f} s")
-    sweep_id = next(line.split()[1].rstrip(":") for line in result.stdout.splitlines() if line.startswith("sweep "))
-    experiment = rest(url, "experiments/get-by-name", experiment_name="bench")["experiment"]
-    runs = rest(url, "runs/search", {"experiment_ids": [experiment["experiment_id"]], "filter": f"tags.sweep_id = '{sweep_id}'"})["runs"]
-    tags = {run["info"]["run_id"]: {tag["key"]: tag["value"] for tag in run["data"].get("tags", [])} for run in runs}
-    (parent,) = [run for run in runs if tags[run["info"]["run_id"]].get("sweep_parent") == "true"]
-    jobs = [run for run in runs if run is not parent]
-    assert parent["info"]["status"] == "FINISHED" and len(jobs) == 2
-    cfg = make_cfg(JOB_QUICK)
-    steps, horizon = list(range(1, cfg.data.seq_len)), list(range(1, cfg.eval.horizon + 1))
-    for run in jobs:
-        run_id = run["info"]["run_id"]
-        params = {param["key"]: param["value"] for param in run["data"]["params"]}
-        assert run["info"]["status"] == "FINISHED" and tags[run_id]["mlflow.parentRunId"] == parent["info"]["run_id"]
-        assert params["tracking.uri"] == url
-        assert not [key for key, value in {**params, **tags[run_id]}.items() if SECRET in value], "a credential reached MLflow"
-        curve = rest(url, "metrics/get-history", run_id=run_id, metric_key="test/mse_t")["metrics"]
-        assert sorted(point["step"] for point in curve) == steps
-        assert sorted(point["step"] for point in rest(url, "metrics/get-history", run_id=run_id, metric_key="rollout/mse_h")["metrics"]) == horizon
-        # Artifacts went through the server to its --artifacts-destination, none to the job's folder.
-        listed = {item["path"] for item in rest(url, "artifacts/list", run_id=run_id, path="curves")["files"]}
-        assert "curves/mse_t.csv" in listed
-        assert (artifacts / experiment["experiment_id"] / run_id / "artifacts" / "curves" / "mse_t.csv").is_file()
+    sweep_id, jobs = sweep_on_server(url, result.stdout, expected=2, artifacts=artifacts)
+    assert all(run["info"]["status"] == "FINISHED" for run in jobs)
     assert not (workdir / "mlflow.db").exists() and not (workdir / "mlruns").exists()
     assert (workdir / "reports" / sweep_id / "report.md").is_file()  # the report is built from the server's runs
 

@@ -1,0 +1,260 @@
+"""Beyond one machine, for real: a one-node SLURM cluster and a Ray head on loopback, each running a
+sweep through its Hydra launcher into the PostgreSQL-backed `mlflow server` of conftest, checked
+through MLflow's REST API. SLURM also kills a job at its time limit, and the rerun resumes it.
+
+The SLURM cluster is what a lab runs, on this machine's CPUs: munge for authentication, slurmctld,
+one slurmd, and slurmdbd on MariaDB so that `sacct` answers (submitit polls job states with it).
+Everything lives in a temporary folder on free ports and is stopped afterwards. It needs Debian's
+munge, slurmctld, slurmd, slurm-client, slurmdbd and mariadb-server (.ci/services.sh installs them)
+and root (slurmd starts each job as its user). Ray comes from `.[test]`. Without them these tests
+skip with the reason, unless BENCH_REQUIRE_SERVICES=1 (set by .ci/run): then they fail.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from conftest import QUICK, SECRET, free_port, rest, run_cli, sweep_on_server, unavailable
+
+SEARCH = os.pathsep.join([os.environ.get("PATH", ""), "/usr/sbin", "/sbin"])
+SLURM_BINARIES = ("munged", "mariadb-install-db", "mariadbd", "slurmdbd", "slurmctld", "slurmd", "sbatch", "sacct", "sacctmgr", "sinfo")
+CREDENTIALS = {"MLFLOW_TRACKING_USERNAME": "alice", "MLFLOW_TRACKING_PASSWORD": SECRET}
+JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32", "threads=1"]
+# The job SLURM kills trains for 55 s of training time (Lightning's max_time, which its checkpoints
+# carry, so the resumed job trains only what is left) in epochs of one batch, each with a checkpoint:
+# at its signal, 20-50 s after it starts, it is past its first checkpoint whatever the machine's speed.
+LONG = ["trainer.max_epochs=100000", "trainer.max_time=00:00:00:55"]
+
+
+@dataclass
+class Daemons:
+    """Processes started in their own sessions, stopped together; their logs for failure messages."""
+
+    folder: Path
+    processes: list = field(default_factory=list)
+
+    def start(self, name: str, command: list[str], env: dict, stop: signal.Signals = signal.SIGTERM) -> None:
+        log = open(self.folder / f"{name}.out", "w")
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **env}, start_new_session=True, cwd=self.folder)
+        self.processes.append((name, process, log, stop))
+
+    def logs(self) -> str:
+        tails = []
+        for path in sorted(self.folder.glob("*.out")) + sorted(self.folder.glob("*.log")):
+            tails.append(f"--- {path.name}\n" + path.read_text(errors="replace")[-1500:])
+        return "\n".join(tails)
+
+    def wait_for(self, what: str, ready, seconds: float = 90) -> None:
+        deadline = time.monotonic() + seconds
+        while not ready():
+            dead = [name for name, process, *_ in self.processes if process.poll() is not None]
+            if dead or time.monotonic() > deadline:
+                pytest.fail(f"{what} did not come up{' (' + ', '.join(dead) + ' exited)' if dead else ''}:\n{self.logs()}")
+            time.sleep(0.3)
+
+    def stop(self) -> None:
+        for _, process, _, stop in reversed(self.processes):
+            if process.poll() is None:
+                os.killpg(process.pid, stop)
+        for _, process, log, _ in reversed(self.processes):
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait(timeout=10)
+            log.close()
+
+
+def succeeds(command: list[str], env: dict) -> bool:
+    return subprocess.run(command, env={**os.environ, **env}, capture_output=True, timeout=30).returncode == 0
+
+
+def listening(port: int) -> bool:
+    with socket.socket() as sock:
+        return sock.connect_ex(("127.0.0.1", port)) == 0
+
+
+SLURM_CONF = """\
+ClusterName=bench
+SlurmctldHost={host}(127.0.0.1)
+SlurmctldPort={ctld_port}
+SlurmdPort={slurmd_port}
+SlurmUser=root
+AuthType=auth/munge
+CredType=cred/munge
+AuthInfo=socket={folder}/munge.socket
+StateSaveLocation={folder}/state
+SlurmdSpoolDir={folder}/spool
+SlurmctldPidFile={folder}/slurmctld.pid
+SlurmdPidFile={folder}/slurmd.pid
+SlurmctldLogFile={folder}/slurmctld.log
+SlurmdLogFile={folder}/slurmd.log
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+SelectType=select/cons_tres
+SelectTypeParameters=CR_Core
+JobAcctGatherType=jobacct_gather/none
+AccountingStorageType=accounting_storage/slurmdbd
+AccountingStorageHost=127.0.0.1
+AccountingStoragePort={dbd_port}
+AccountingStoragePass={folder}/munge.socket
+MpiDefault=none
+ReturnToService=2
+KillWait=10
+MinJobAge=600
+NodeName={host} NodeAddr=127.0.0.1 CPUs={cpus} RealMemory={memory_mb} State=UNKNOWN
+PartitionName=debug Nodes={host} Default=YES MaxTime=INFINITE State=UP
+"""
+
+SLURMDBD_CONF = """\
+AuthType=auth/munge
+AuthInfo=socket={folder}/munge.socket
+DbdAddr=127.0.0.1
+DbdHost=localhost
+DbdPort={dbd_port}
+SlurmUser=root
+StorageType=accounting_storage/mysql
+StorageHost=127.0.0.1
+StoragePort={db_port}
+StorageUser=root
+StorageLoc=bench_accounting
+PidFile={folder}/slurmdbd.pid
+LogFile={folder}/slurmdbd.log
+"""
+
+
+@pytest.fixture(scope="module")
+def slurm():
+    """A one-node SLURM cluster with accounting: the environment its commands need (SLURM_CONF)."""
+    missing = [name for name in SLURM_BINARIES if shutil.which(name, path=SEARCH) is None]
+    if missing:
+        unavailable(f"SLURM is not installed (no {', '.join(missing)}): apt-get install -y munge slurmctld slurmd slurm-client slurmdbd mariadb-server, or run .ci/services.sh")
+    if os.geteuid() != 0:
+        unavailable("a SLURM cluster needs root: slurmd starts each job as its user")
+    folder = Path(tempfile.mkdtemp(prefix="bench-slurm-"))
+    folder.chmod(0o755)  # munged wants its socket's folder searchable by all (jobs talk to it)
+    for sub in ("state", "spool", "db"):
+        (folder / sub).mkdir()
+    settings = {"folder": folder, "host": socket.gethostname().split(".")[0], "cpus": os.cpu_count(), "memory_mb": os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2**20}
+    settings.update({name: free_port() for name in ("ctld_port", "slurmd_port", "dbd_port", "db_port")})
+    (folder / "slurm.conf").write_text(SLURM_CONF.format(**settings))
+    (folder / "slurmdbd.conf").write_text(SLURMDBD_CONF.format(**settings))
+    (folder / "slurmdbd.conf").chmod(0o600)  # slurmdbd refuses a config others can read
+    (folder / "munge.key").write_bytes(secrets.token_bytes(1024))
+    (folder / "munge.key").chmod(0o400)
+    env = {"SLURM_CONF": str(folder / "slurm.conf"), "PATH": SEARCH}
+    daemons = Daemons(folder)
+    try:
+        munge = [f"--socket={folder}/munge.socket", f"--key-file={folder}/munge.key", f"--pid-file={folder}/munged.pid", f"--seed-file={folder}/munged.seed", f"--log-file={folder}/munged.log"]
+        daemons.start("munged", ["munged", "-F", *munge], env)
+        subprocess.run(["mariadb-install-db", "--no-defaults", f"--datadir={folder}/db", "--user=root", "--skip-test-db"], cwd=folder, capture_output=True, check=True, timeout=120)
+        database = ["mariadbd", "--no-defaults", f"--datadir={folder}/db", f"--socket={folder}/mariadb.socket", f"--port={settings['db_port']}"]
+        daemons.start("mariadbd", [*database, "--bind-address=127.0.0.1", "--user=root", "--skip-grant-tables", f"--log-error={folder}/mariadb.log"], env)
+        daemons.wait_for("MariaDB", lambda: listening(settings["db_port"]))
+        daemons.start("slurmdbd", ["slurmdbd", "-D"], env)
+        daemons.wait_for("slurmdbd", lambda: succeeds(["sacctmgr", "-n", "list", "cluster"], env))
+        subprocess.run(["sacctmgr", "-i", "add", "cluster", "bench"], env={**os.environ, **env}, capture_output=True, check=True, timeout=30)
+        daemons.start("slurmctld", ["slurmctld", "-D", "-i"], env)
+        daemons.start("slurmd", ["slurmd", "-D"], env)
+        idle = lambda: subprocess.run(["sinfo", "-h", "-o", "%T"], env={**os.environ, **env}, capture_output=True, text=True).stdout.strip() == "idle"
+        daemons.wait_for("the SLURM node", idle)
+        yield env
+    finally:
+        subprocess.run(["scancel", "--full", "--user=root"], env={**os.environ, **env}, capture_output=True, timeout=30)
+        daemons.stop()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def accounting(env: dict, job: str) -> dict[str, str]:
+    """sacct's state of each task of a job array: {'12_0': 'COMPLETED', ...}."""
+    out = subprocess.run(["sacct", "-n", "-X", "-P", "-o", "JobID,State", "-j", job], env={**os.environ, **env}, capture_output=True, text=True, check=True, timeout=30)
+    return dict(line.split("|") for line in out.stdout.split())
+
+
+def test_slurm_job_killed_at_its_time_limit_then_a_sweep_resumes_it_into_the_server(server, slurm, tmp_path):
+    """A long job with timeout_min=1 and signal_delay_s=10 gets SLURM's USR2 before its limit (at
+    slurmctld's next check, every 30 s), past its first checkpoint: its run ends FAILED. Then a two-job sweep (sbatch array, default
+    limit) that holds the same configuration resumes it from its checkpoint into the same run, to
+    FINISHED, next to a new 1-epoch job; both reach the server with their curves and artifacts."""
+    url, artifacts = server
+    env = {**slurm, "MLFLOW_TRACKING_URI": url, **CREDENTIALS}
+    quick = [arg for arg in JOB_QUICK if not arg.startswith("trainer.max_epochs=")]
+    common = ["-m", "tracking=server", "model=afa", "seed=0", "hydra/launcher=slurm", "hydra.launcher.cpus_per_task=1", "hydra.launcher.mem_gb=1", *quick]
+    started = time.perf_counter()
+    limited = ["hydra.launcher.timeout_min=1", "hydra.launcher.signal_delay_s=10"]
+    first = run_cli([*common, *LONG, *limited], tmp_path, timeout=300, env=env)
+    first_s = time.perf_counter() - started
+    assert first.returncode == 1 and "timed-out" in first.stderr, first.stdout[-2000:] + first.stderr[-3000:]
+    (script,) = (tmp_path).glob("multirun/*/*/.submitit/*/*_submission.sh")
+    for line in ("#SBATCH --time=1", "#SBATCH --signal=USR2@10", "#SBATCH --cpus-per-task=1", "#SBATCH --mem=1GB", "#SBATCH --ntasks-per-node=1"):
+        assert line in script.read_text(), script.read_text()
+    first_jobs = accounting(slurm, script.parent.name)
+    _, (killed,) = sweep_on_server(url, first.stdout, expected=1)
+    assert killed["info"]["status"] == "FAILED"
+    killed_id = killed["info"]["run_id"]
+    stopped_at = max(point["step"] for point in rest(url, "metrics/get-history", run_id=killed_id, metric_key="train/loss")["metrics"])
+    assert stopped_at > 0  # killed after its first checkpoint
+
+    started = time.perf_counter()
+    again = run_cli([*common, "trainer.max_epochs=1,100000", LONG[1]], tmp_path, timeout=300, env=env)
+    again_s = time.perf_counter() - started
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
+    scripts = sorted((tmp_path).glob("multirun/*/*/.submitit/*/*_submission.sh"))
+    logs = "".join(path.read_text() for path in scripts[-1].parent.parent.glob("*_*/*_log.*"))
+    assert f"resuming MLflow run {killed_id}" in logs
+    sweep_id, jobs = sweep_on_server(url, again.stdout, expected=2, artifacts=artifacts)
+    assert killed_id in {run["info"]["run_id"] for run in jobs} and all(run["info"]["status"] == "FINISHED" for run in jobs)
+    # one history across the kill: every training step once, and on past where the kill stopped it
+    steps = [point["step"] for point in rest(url, "metrics/get-history", run_id=killed_id, metric_key="train/loss")["metrics"]]
+    assert sorted(steps) == sorted(set(steps)) and max(steps) > stopped_at
+    print(f"\nslurm: killed job {first_jobs} after {first_s:.0f} s at step {stopped_at}, run {killed_id} FAILED; "
+          f"sweep {sweep_id} {accounting(slurm, scripts[-1].parent.name)} in {again_s:.0f} s resumed it to FINISHED at step {max(steps)}")
+
+
+@pytest.fixture(scope="module")
+def ray_head(tmp_path_factory):
+    """`ray start --head` on loopback with a token (Ray 2.5x asks for one): the environment a driver needs."""
+    ray = shutil.which("ray", path=str(Path(sys.executable).parent)) or shutil.which("ray")
+    if ray is None:
+        unavailable("Ray is not installed: pip install -e '.[test]' (or '.[ray]')")
+    folder = Path(tempfile.mkdtemp(prefix="bench-ray-"))  # short: Ray's socket paths must fit in 107 bytes
+    port = free_port()
+    env = {"RAY_ADDRESS": f"127.0.0.1:{port}", "RAY_AUTH_TOKEN": secrets.token_hex(16)}
+    daemons = Daemons(folder)
+    command = [ray, "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}", "--num-cpus=2", "--include-dashboard=false"]
+    command += ["--disable-usage-stats", f"--temp-dir={folder}", f"--ray-client-server-port={free_port()}", f"--dashboard-agent-listen-port={free_port()}"]
+    try:
+        daemons.start("ray", command, {k: v for k, v in env.items() if k != "RAY_ADDRESS"}, stop=signal.SIGINT)  # --block stops its processes on ^C
+        daemons.wait_for("the Ray head", lambda: succeeds([ray, "status", f"--address=127.0.0.1:{port}"], env), seconds=120)
+        yield env
+    finally:
+        daemons.stop()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def test_ray_sweep_reaches_the_server(server, ray_head, tmp_path):
+    """Two Ray tasks on the head's 2 CPUs with tracking=server; the tracking URI and credentials
+    travel from the driver's environment, not from the cluster's."""
+    url, artifacts = server
+    env = {**ray_head, "MLFLOW_TRACKING_URI": url, **CREDENTIALS}
+    args = ["-m", "tracking=server", "model=afa", "model.num_gu=1,2", "seed=0", "hydra/launcher=ray", "hydra.launcher.ray.remote.num_cpus=1", *JOB_QUICK]
+    started = time.perf_counter()
+    result = run_cli(args, tmp_path, timeout=300, env=env)
+    seconds = time.perf_counter() - started
+    assert result.returncode == 0, result.stderr[-3000:]
+    sweep_id, jobs = sweep_on_server(url, result.stdout, expected=2, artifacts=artifacts)
+    assert all(run["info"]["status"] == "FINISHED" for run in jobs)
+    assert ray_head["RAY_AUTH_TOKEN"] not in str(jobs)
+    print(f"ray: 2 jobs in {seconds:.0f} s; sweep {sweep_id}")
