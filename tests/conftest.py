@@ -15,6 +15,7 @@ import tempfile
 import time
 import urllib.parse
 import urllib.request
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
@@ -99,6 +100,45 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
+@dataclass
+class Daemons:
+    """Processes started in their own sessions, stopped together; their logs for failure messages."""
+
+    folder: Path
+    processes: list = field(default_factory=list)
+
+    def start(self, name: str, command: list[str], env: dict, stop: signal.Signals = signal.SIGTERM) -> None:
+        log = open(self.folder / f"{name}.out", "w")
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **env}, start_new_session=True, cwd=self.folder)
+        self.processes.append((name, process, log, stop))
+
+    def logs(self) -> str:
+        tails = []
+        for path in sorted(self.folder.glob("*.out")) + sorted(self.folder.glob("*.log")):
+            tails.append(f"--- {path.name}\n" + path.read_text(errors="replace")[-1500:])
+        return "\n".join(tails)
+
+    def wait_for(self, what: str, ready, seconds: float = 90) -> None:
+        deadline = time.monotonic() + seconds
+        while not ready():
+            dead = [name for name, process, *_ in self.processes if process.poll() is not None]
+            if dead or time.monotonic() > deadline:
+                pytest.fail(f"{what} did not come up{' (' + ', '.join(dead) + ' exited)' if dead else ''}:\n{self.logs()}")
+            time.sleep(0.3)
+
+    def stop(self) -> None:
+        for _, process, _, stop in reversed(self.processes):
+            if process.poll() is None:
+                os.killpg(process.pid, stop)
+        for _, process, log, _ in reversed(self.processes):
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)
+                process.wait(timeout=10)
+            log.close()
+
+
 @pytest.fixture(scope="session")
 def postgres():
     """A PostgreSQL cluster in a temporary folder on a free loopback port: its mlflow database's URI.
@@ -144,28 +184,22 @@ def server(postgres, tmp_path_factory):
     artifacts, port = folder / "artifacts", free_port()
     command = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", postgres, "--artifacts-destination", str(artifacts)]
     command += ["--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
-    log = open(folder / "server.log", "w")
-    process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
+    daemons = Daemons(folder)
     try:
-        deadline = time.monotonic() + 180  # the first start creates the schema: ~30 s here, not a fixed sleep
-        while True:
-            try:
-                urllib.request.urlopen(url + "/health", timeout=2).close()
-                break
-            except OSError:
-                if process.poll() is not None or time.monotonic() > deadline:
-                    pytest.fail(f"mlflow server did not come up: {(folder / 'server.log').read_text()[-3000:]}")
-                time.sleep(0.5)
+        daemons.start("server", command, {}, stop=signal.SIGKILL)  # its data is thrown away; SIGTERM takes ~10 s
+        daemons.wait_for("mlflow server", lambda: healthy(url), seconds=180)  # the first start creates the schema: ~30 s here
         yield url, artifacts
     finally:
-        os.killpg(process.pid, signal.SIGTERM)  # the server and its workers; its data is thrown away
-        try:
-            process.wait(timeout=3)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait(timeout=10)
-        log.close()
+        daemons.stop()
+
+
+def healthy(url: str) -> bool:
+    try:
+        urllib.request.urlopen(url + "/health", timeout=2).close()
+        return True
+    except OSError:
+        return False
 
 
 def rest(url: str, endpoint: str, body: dict | None = None, **query) -> dict:

@@ -21,12 +21,11 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 
-from conftest import QUICK, SECRET, free_port, rest, run_cli, sweep_on_server, unavailable
+from conftest import QUICK, SECRET, Daemons, free_port, rest, run_cli, sweep_on_server, unavailable
 
 SEARCH = os.pathsep.join([os.environ.get("PATH", ""), "/usr/sbin", "/sbin"])
 SLURM_BINARIES = ("munged", "mariadb-install-db", "mariadbd", "slurmdbd", "slurmctld", "slurmd", "sbatch", "sacct", "sacctmgr", "sinfo")
@@ -36,45 +35,6 @@ JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=3
 # carry, so the resumed job trains only what is left) in epochs of one batch, each with a checkpoint:
 # at its signal, 20-50 s after it starts, it is past its first checkpoint whatever the machine's speed.
 LONG = ["trainer.max_epochs=100000", "trainer.max_time=00:00:00:55"]
-
-
-@dataclass
-class Daemons:
-    """Processes started in their own sessions, stopped together; their logs for failure messages."""
-
-    folder: Path
-    processes: list = field(default_factory=list)
-
-    def start(self, name: str, command: list[str], env: dict, stop: signal.Signals = signal.SIGTERM) -> None:
-        log = open(self.folder / f"{name}.out", "w")
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **env}, start_new_session=True, cwd=self.folder)
-        self.processes.append((name, process, log, stop))
-
-    def logs(self) -> str:
-        tails = []
-        for path in sorted(self.folder.glob("*.out")) + sorted(self.folder.glob("*.log")):
-            tails.append(f"--- {path.name}\n" + path.read_text(errors="replace")[-1500:])
-        return "\n".join(tails)
-
-    def wait_for(self, what: str, ready, seconds: float = 90) -> None:
-        deadline = time.monotonic() + seconds
-        while not ready():
-            dead = [name for name, process, *_ in self.processes if process.poll() is not None]
-            if dead or time.monotonic() > deadline:
-                pytest.fail(f"{what} did not come up{' (' + ', '.join(dead) + ' exited)' if dead else ''}:\n{self.logs()}")
-            time.sleep(0.3)
-
-    def stop(self) -> None:
-        for _, process, _, stop in reversed(self.processes):
-            if process.poll() is None:
-                os.killpg(process.pid, stop)
-        for _, process, log, _ in reversed(self.processes):
-            try:
-                process.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(process.pid, signal.SIGKILL)
-                process.wait(timeout=10)
-            log.close()
 
 
 def succeeds(command: list[str], env: dict) -> bool:
