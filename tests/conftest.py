@@ -211,13 +211,13 @@ def rest(url: str, endpoint: str, body: dict | None = None, **query) -> dict:
         return json.load(response)
 
 
-def sweep_on_server(url: str, stdout: str, expected: int, artifacts: Path | None = None) -> tuple[str, list[dict]]:
+def sweep_on_server(url: str, stdout: str, expected: int, artifacts: Path | None = None, experiment: str = "bench") -> tuple[str, list[dict]]:
     """The sweep a CLI run printed, as the server has it: (sweep id, its job runs). Checks the parent
     run, each job's parent link, its tracking.uri param, that no credential reached a param or tag,
     and, with `artifacts` (the server's --artifacts-destination), each FINISHED run's curves and
     artifacts, which went through the server and to no local file."""
     sweep_id = next(line.split()[1].rstrip(":") for line in stdout.splitlines() if line.startswith("sweep "))
-    experiment = rest(url, "experiments/get-by-name", experiment_name="bench")["experiment"]["experiment_id"]
+    experiment = rest(url, "experiments/get-by-name", experiment_name=experiment)["experiment"]["experiment_id"]
     runs = rest(url, "runs/search", {"experiment_ids": [experiment], "filter": f"tags.sweep_id = '{sweep_id}'"})["runs"]
     tags = {run["info"]["run_id"]: {tag["key"]: tag["value"] for tag in run["data"].get("tags", [])} for run in runs}
     (parent,) = [run for run in runs if tags[run["info"]["run_id"]].get("sweep_parent") == "true"]

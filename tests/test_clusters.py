@@ -31,6 +31,8 @@ SEARCH = os.pathsep.join([os.environ.get("PATH", ""), "/usr/sbin", "/sbin"])
 SLURM_BINARIES = ("munged", "mariadb-install-db", "mariadbd", "slurmdbd", "slurmctld", "slurmd", "sbatch", "sacct", "sacctmgr", "sinfo")
 CREDENTIALS = {"MLFLOW_TRACKING_USERNAME": "alice", "MLFLOW_TRACKING_PASSWORD": SECRET}
 JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32", "threads=1"]
+# Each test has its MLflow experiment on the shared server: the same configuration in another
+# test's experiment would be skipped as FINISHED there instead of run here.
 # The job SLURM kills trains for 55 s of training time (Lightning's max_time, which its checkpoints
 # carry, so the resumed job trains only what is left) in epochs of one batch, each with a checkpoint:
 # at its signal, 20-50 s after it starts, it is past its first checkpoint whatever the machine's speed.
@@ -151,7 +153,7 @@ def test_slurm_job_killed_at_its_time_limit_then_a_sweep_resumes_it_into_the_ser
     url, artifacts = server
     env = {**slurm, "MLFLOW_TRACKING_URI": url, **CREDENTIALS}
     quick = [arg for arg in JOB_QUICK if not arg.startswith("trainer.max_epochs=")]
-    common = ["-m", "tracking=server", "model=afa", "seed=0", "hydra/launcher=slurm", "hydra.launcher.cpus_per_task=1", "hydra.launcher.mem_gb=1", *quick]
+    common = ["-m", "tracking=server", "tracking.experiment=slurm", "model=afa", "seed=0", "hydra/launcher=slurm", "hydra.launcher.cpus_per_task=1", "hydra.launcher.mem_gb=1", *quick]
     started = time.perf_counter()
     limited = ["hydra.launcher.timeout_min=1", "hydra.launcher.signal_delay_s=10"]
     first = run_cli([*common, *LONG, *limited], tmp_path, timeout=300, env=env)
@@ -161,7 +163,7 @@ def test_slurm_job_killed_at_its_time_limit_then_a_sweep_resumes_it_into_the_ser
     for line in ("#SBATCH --time=1", "#SBATCH --signal=USR2@10", "#SBATCH --cpus-per-task=1", "#SBATCH --mem=1GB", "#SBATCH --ntasks-per-node=1"):
         assert line in script.read_text(), script.read_text()
     first_jobs = accounting(slurm, script.parent.name)
-    _, (killed,) = sweep_on_server(url, first.stdout, expected=1)
+    _, (killed,) = sweep_on_server(url, first.stdout, expected=1, experiment="slurm")
     assert killed["info"]["status"] == "FAILED"
     killed_id = killed["info"]["run_id"]
     stopped_at = max(point["step"] for point in rest(url, "metrics/get-history", run_id=killed_id, metric_key="train/loss")["metrics"])
@@ -174,7 +176,7 @@ def test_slurm_job_killed_at_its_time_limit_then_a_sweep_resumes_it_into_the_ser
     scripts = sorted((tmp_path).glob("multirun/*/*/.submitit/*/*_submission.sh"))
     logs = "".join(path.read_text() for path in scripts[-1].parent.parent.glob("*_*/*_log.*"))
     assert f"resuming MLflow run {killed_id}" in logs
-    sweep_id, jobs = sweep_on_server(url, again.stdout, expected=2, artifacts=artifacts)
+    sweep_id, jobs = sweep_on_server(url, again.stdout, expected=2, artifacts=artifacts, experiment="slurm")
     assert killed_id in {run["info"]["run_id"] for run in jobs} and all(run["info"]["status"] == "FINISHED" for run in jobs)
     # one history across the kill: every training step once, and on past where the kill stopped it
     steps = [point["step"] for point in rest(url, "metrics/get-history", run_id=killed_id, metric_key="train/loss")["metrics"]]
@@ -209,12 +211,12 @@ def test_ray_sweep_reaches_the_server(server, ray_head, tmp_path):
     travel from the driver's environment, not from the cluster's."""
     url, artifacts = server
     env = {**ray_head, "MLFLOW_TRACKING_URI": url, **CREDENTIALS}
-    args = ["-m", "tracking=server", "model=afa", "model.num_gu=1,2", "seed=0", "hydra/launcher=ray", "hydra.launcher.ray.remote.num_cpus=1", *JOB_QUICK]
+    args = ["-m", "tracking=server", "tracking.experiment=ray", "model=afa", "model.num_gu=1,2", "seed=0", "hydra/launcher=ray", "hydra.launcher.ray.remote.num_cpus=1", *JOB_QUICK]
     started = time.perf_counter()
     result = run_cli(args, tmp_path, timeout=300, env=env)
     seconds = time.perf_counter() - started
     assert result.returncode == 0, result.stderr[-3000:]
-    sweep_id, jobs = sweep_on_server(url, result.stdout, expected=2, artifacts=artifacts)
+    sweep_id, jobs = sweep_on_server(url, result.stdout, expected=2, artifacts=artifacts, experiment="ray")
     assert all(run["info"]["status"] == "FINISHED" for run in jobs)
     assert ray_head["RAY_AUTH_TOKEN"] not in str(jobs)
     print(f"ray: 2 jobs in {seconds:.0f} s; sweep {sweep_id}")
