@@ -33,10 +33,10 @@ CREDENTIALS = {"MLFLOW_TRACKING_USERNAME": "alice", "MLFLOW_TRACKING_PASSWORD": 
 JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32", "threads=1"]
 # Each test has its MLflow experiment on the shared server: the same configuration in another
 # test's experiment would be skipped as FINISHED there instead of run here.
-# The job SLURM kills trains for 55 s of training time (Lightning's max_time, which its checkpoints
+# The job SLURM kills trains for 45 s of training time (Lightning's max_time, which its checkpoints
 # carry, so the resumed job trains only what is left) in epochs of one batch, each with a checkpoint:
 # at its signal, 20-50 s after it starts, it is past its first checkpoint whatever the machine's speed.
-LONG = ["trainer.max_epochs=100000", "trainer.max_time=00:00:00:55"]
+LONG = ["trainer.max_epochs=100000", "trainer.max_time=00:00:00:45"]
 
 
 def succeeds(command: list[str], env: dict) -> bool:

@@ -1,5 +1,5 @@
-"""Where jobs run: the SLURM and Ray launcher configs (conf/hydra/launcher/), a real sweep through
-submitit's local executor, and models that keep every tensor on their input's device (GPU)."""
+"""Where jobs run: the SLURM and Ray launcher configs (conf/hydra/launcher/; tests/test_clusters.py
+runs both on real clusters), and models that keep every tensor on their input's device (GPU)."""
 
 from __future__ import annotations
 
@@ -11,16 +11,11 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from hydra.utils import instantiate
-from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
 from bench.app import config_dir
-from conftest import QUICK, run_cli
-
-# One training batch and one test batch per job: these tests are about where jobs run.
-JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
 
 
 def hydra_cfg(overrides):
@@ -61,27 +56,6 @@ def test_slurm_resources_are_keys_and_reach_sbatch(tmp_path, monkeypatch):
     for line in ("#SBATCH --partition=gpu", "#SBATCH --gpus-per-node=1", "#SBATCH --time=30", "#SBATCH --cpus-per-task=4", "#SBATCH --ntasks-per-node=1"):
         assert line in script, script
     assert "export OMP_NUM_THREADS=$((SLURM_CPUS_PER_TASK > 0 ? SLURM_CPUS_PER_TASK : 1))" in script
-
-
-def test_submitit_local_sweep_with_the_slurm_resources(workdir):
-    """A real multirun through submitit's local executor, with the base resources of
-    hydra/launcher=slurm (the keys both executors share): every job is its own process, its run
-    is FINISHED in the sweep, and trainer.accelerator=auto trains on whatever the machine has."""
-    pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="needs `pip install -e '.[slurm]'`")
-    slurm = launcher(["hydra/launcher=slurm"])
-    shared = {key: slurm[key] for key in ("timeout_min", "nodes", "tasks_per_node", "mem_gb", "gpus_per_node")}
-    resources = [f"hydra.launcher.{key}={value}" for key, value in shared.items()] + ["hydra.launcher.cpus_per_task=1"]
-    args = ["-m", "model=afa", "model.num_gu=1,2", "seed=0", "hydra/launcher=submitit_local", *resources, "threads=1", "trainer.accelerator=auto", *JOB_QUICK]
-    result = run_cli(args, workdir, timeout=240)
-    assert result.returncode == 0, result.stderr[-3000:]
-    sweep_id = next(line.split()[1].rstrip(":") for line in result.stdout.splitlines() if line.startswith("sweep "))
-    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
-    runs = client.search_runs([client.get_experiment_by_name("bench").experiment_id], f"tags.sweep_id = '{sweep_id}'")
-    jobs = [run for run in runs if run.data.tags.get("sweep_parent") != "true"]
-    assert sorted(run.data.params["model.num_gu"] for run in jobs) == ["1", "2"]
-    assert all(run.info.status == "FINISHED" for run in jobs)
-    assert {run.data.params["trainer.accelerator"] for run in jobs} == {"auto"}
-    assert len(list(workdir.glob("multirun/*/*/.submitit/*/*_log.out"))) == 2  # one submitit job each
 
 
 def test_ray_config_composes():
