@@ -178,9 +178,10 @@ def test_slurm_job_killed_at_its_time_limit_then_a_sweep_resumes_it_into_the_ser
     assert f"resuming MLflow run {killed_id}" in logs
     sweep_id, jobs = sweep_on_server(url, again.stdout, expected=2, artifacts=artifacts, experiment="slurm")
     assert killed_id in {run["info"]["run_id"] for run in jobs} and all(run["info"]["status"] == "FINISHED" for run in jobs)
-    # one history across the kill: every training step once, and on past where the kill stopped it
+    # one history across the kill, with no gap, on past where the kill stopped it (the steps after
+    # the last checkpoint are trained again, so they are logged twice)
     steps = [point["step"] for point in rest(url, "metrics/get-history", run_id=killed_id, metric_key="train/loss")["metrics"]]
-    assert sorted(steps) == sorted(set(steps)) and max(steps) > stopped_at
+    assert set(steps) == set(range(max(steps) + 1)) and max(steps) > stopped_at
     print(f"\nslurm: killed job {first_jobs} after {first_s:.0f} s at step {stopped_at}, run {killed_id} FAILED; "
           f"sweep {sweep_id} {accounting(slurm, scripts[-1].parent.name)} in {again_s:.0f} s resumed it to FINISHED at step {max(steps)}")
 
