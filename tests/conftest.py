@@ -35,6 +35,8 @@ QUICK = [
     "data.num_sequences.val=32",
     "data.num_sequences.test=64",
 ]
+# One training batch and 32 test sequences per job: for the tests of where and how jobs run.
+JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
 
 
 @pytest.fixture

@@ -25,22 +25,25 @@ from pathlib import Path
 
 import pytest
 
-from conftest import QUICK, SECRET, Daemons, free_port, rest, run_cli, sweep_on_server, unavailable
+from conftest import JOB_QUICK, SECRET, Daemons, free_port, rest, run_cli, sweep_on_server, unavailable
 
 SEARCH = os.pathsep.join([os.environ.get("PATH", ""), "/usr/sbin", "/sbin"])
 SLURM_BINARIES = ("munged", "mariadb-install-db", "mariadbd", "slurmdbd", "slurmctld", "slurmd", "sbatch", "sacct", "sacctmgr", "sinfo")
 CREDENTIALS = {"MLFLOW_TRACKING_USERNAME": "alice", "MLFLOW_TRACKING_PASSWORD": SECRET}
-JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32", "threads=1"]
-# Each test has its MLflow experiment on the shared server: the same configuration in another
-# test's experiment would be skipped as FINISHED there instead of run here.
+ONE_THREAD = [*JOB_QUICK, "threads=1"]  # two 1-CPU jobs at once on the 2-CPU node
 # The job SLURM kills trains for 45 s of training time (Lightning's max_time, which its checkpoints
 # carry, so the resumed job trains only what is left) in epochs of one batch, each with a checkpoint:
 # at its signal, 20-50 s after it starts, it is past its first checkpoint whatever the machine's speed.
 LONG = ["trainer.max_epochs=100000", "trainer.max_time=00:00:00:45"]
 
 
-def succeeds(command: list[str], env: dict) -> bool:
-    return subprocess.run(command, env={**os.environ, **env}, capture_output=True, timeout=30).returncode == 0
+def command(args: list[str], env: dict, check: bool = False) -> subprocess.CompletedProcess:
+    """A cluster's command-line tool with its environment (SLURM_CONF, RAY_ADDRESS) on top of ours."""
+    return subprocess.run(args, env={**os.environ, **env}, capture_output=True, text=True, check=check, timeout=30)
+
+
+def succeeds(args: list[str], env: dict) -> bool:
+    return command(args, env).returncode == 0
 
 
 def listening(port: int) -> bool:
@@ -127,60 +130,66 @@ def slurm():
         daemons.wait_for("MariaDB", lambda: listening(settings["db_port"]))
         daemons.start("slurmdbd", ["slurmdbd", "-D"], env)
         daemons.wait_for("slurmdbd", lambda: succeeds(["sacctmgr", "-n", "list", "cluster"], env))
-        subprocess.run(["sacctmgr", "-i", "add", "cluster", "bench"], env={**os.environ, **env}, capture_output=True, check=True, timeout=30)
+        command(["sacctmgr", "-i", "add", "cluster", "bench"], env, check=True)
         daemons.start("slurmctld", ["slurmctld", "-D", "-i"], env)
         daemons.start("slurmd", ["slurmd", "-D"], env)
-        idle = lambda: subprocess.run(["sinfo", "-h", "-o", "%T"], env={**os.environ, **env}, capture_output=True, text=True).stdout.strip() == "idle"
-        daemons.wait_for("the SLURM node", idle)
+        daemons.wait_for("the SLURM node", lambda: command(["sinfo", "-h", "-o", "%T"], env).stdout.strip() == "idle")
         yield env
     finally:
-        subprocess.run(["scancel", "--full", "--user=root"], env={**os.environ, **env}, capture_output=True, timeout=30)
+        command(["scancel", "--full", "--user=root"], env)
         daemons.stop()
         shutil.rmtree(folder, ignore_errors=True)
 
 
 def accounting(env: dict, job: str) -> dict[str, str]:
     """sacct's state of each task of a job array: {'12_0': 'COMPLETED', ...}."""
-    out = subprocess.run(["sacct", "-n", "-X", "-P", "-o", "JobID,State", "-j", job], env={**os.environ, **env}, capture_output=True, text=True, check=True, timeout=30)
+    out = command(["sacct", "-n", "-X", "-P", "-o", "JobID,State", "-j", job], env, check=True)
     return dict(line.split("|") for line in out.stdout.split())
+
+
+def loss_steps(url: str, run_id: str) -> list[int]:
+    """The steps of a run's train/loss history, as the server has them."""
+    return [point["step"] for point in rest(url, "metrics/get-history", run_id=run_id, metric_key="train/loss")["metrics"]]
 
 
 def test_slurm_job_killed_at_its_time_limit_then_a_sweep_resumes_it_into_the_server(server, slurm, tmp_path):
     """A long job with timeout_min=1 and signal_delay_s=10 gets SLURM's USR2 before its limit (at
-    slurmctld's next check, every 30 s), past its first checkpoint: its run ends FAILED. Then a two-job sweep (sbatch array, default
-    limit) that holds the same configuration resumes it from its checkpoint into the same run, to
-    FINISHED, next to a new 1-epoch job; both reach the server with their curves and artifacts."""
+    slurmctld's next check, every 30 s), past its first checkpoint: its run ends FAILED. Then a
+    two-job sweep (sbatch array, default limit) that holds the same configuration resumes it from
+    its checkpoint into the same run, to FINISHED, next to a new 1-epoch job; both reach the server
+    with their curves and artifacts. Each cluster test has its own MLflow experiment on the shared
+    server: a configuration another test finished there would be skipped, not run."""
     url, artifacts = server
     env = {**slurm, "MLFLOW_TRACKING_URI": url, **CREDENTIALS}
-    quick = [arg for arg in JOB_QUICK if not arg.startswith("trainer.max_epochs=")]
+    quick = [arg for arg in ONE_THREAD if not arg.startswith("trainer.max_epochs=")]
     common = ["-m", "tracking=server", "tracking.experiment=slurm", "model=afa", "seed=0", "hydra/launcher=slurm", "hydra.launcher.cpus_per_task=1", "hydra.launcher.mem_gb=1", *quick]
     started = time.perf_counter()
     limited = ["hydra.launcher.timeout_min=1", "hydra.launcher.signal_delay_s=10"]
     first = run_cli([*common, *LONG, *limited], tmp_path, timeout=300, env=env)
     first_s = time.perf_counter() - started
     assert first.returncode == 1 and "timed-out" in first.stderr, first.stdout[-2000:] + first.stderr[-3000:]
-    (script,) = (tmp_path).glob("multirun/*/*/.submitit/*/*_submission.sh")
+    (script,) = tmp_path.glob("multirun/*/*/.submitit/*/*_submission.sh")
     for line in ("#SBATCH --time=1", "#SBATCH --signal=USR2@10", "#SBATCH --cpus-per-task=1", "#SBATCH --mem=1GB", "#SBATCH --ntasks-per-node=1"):
         assert line in script.read_text(), script.read_text()
     first_jobs = accounting(slurm, script.parent.name)
     _, (killed,) = sweep_on_server(url, first.stdout, expected=1, experiment="slurm")
     assert killed["info"]["status"] == "FAILED"
     killed_id = killed["info"]["run_id"]
-    stopped_at = max(point["step"] for point in rest(url, "metrics/get-history", run_id=killed_id, metric_key="train/loss")["metrics"])
+    stopped_at = max(loss_steps(url, killed_id))
     assert stopped_at > 0  # killed after its first checkpoint
 
     started = time.perf_counter()
     again = run_cli([*common, "trainer.max_epochs=1,100000", LONG[1]], tmp_path, timeout=300, env=env)
     again_s = time.perf_counter() - started
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
-    scripts = sorted((tmp_path).glob("multirun/*/*/.submitit/*/*_submission.sh"))
+    scripts = sorted(tmp_path.glob("multirun/*/*/.submitit/*/*_submission.sh"))
     logs = "".join(path.read_text() for path in scripts[-1].parent.parent.glob("*_*/*_log.*"))
     assert f"resuming MLflow run {killed_id}" in logs
     sweep_id, jobs = sweep_on_server(url, again.stdout, expected=2, artifacts=artifacts, experiment="slurm")
     assert killed_id in {run["info"]["run_id"] for run in jobs} and all(run["info"]["status"] == "FINISHED" for run in jobs)
     # one history across the kill, with no gap, on past where the kill stopped it (the steps after
     # the last checkpoint are trained again, so they are logged twice)
-    steps = [point["step"] for point in rest(url, "metrics/get-history", run_id=killed_id, metric_key="train/loss")["metrics"]]
+    steps = loss_steps(url, killed_id)
     assert set(steps) == set(range(max(steps) + 1)) and max(steps) > stopped_at
     print(f"\nslurm: killed job {first_jobs} after {first_s:.0f} s at step {stopped_at}, run {killed_id} FAILED; "
           f"sweep {sweep_id} {accounting(slurm, scripts[-1].parent.name)} in {again_s:.0f} s resumed it to FINISHED at step {max(steps)}")
@@ -212,7 +221,7 @@ def test_ray_sweep_reaches_the_server(server, ray_head, tmp_path):
     travel from the driver's environment, not from the cluster's."""
     url, artifacts = server
     env = {**ray_head, "MLFLOW_TRACKING_URI": url, **CREDENTIALS}
-    args = ["-m", "tracking=server", "tracking.experiment=ray", "model=afa", "model.num_gu=1,2", "seed=0", "hydra/launcher=ray", "hydra.launcher.ray.remote.num_cpus=1", *JOB_QUICK]
+    args = ["-m", "tracking=server", "tracking.experiment=ray", "model=afa", "model.num_gu=1,2", "seed=0", "hydra/launcher=ray", "hydra.launcher.ray.remote.num_cpus=1", *ONE_THREAD]
     started = time.perf_counter()
     result = run_cli(args, tmp_path, timeout=300, env=env)
     seconds = time.perf_counter() - started

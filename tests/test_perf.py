@@ -61,8 +61,9 @@ def test_harness_size_is_the_model_the_harness_builds(make_cfg, model):
     if model in ("prednet", "concat"):  # the port's size differs from the harness default, and says so
         assert size_config(model, "port").model.r_stack_sizes == [16, 16] != list(size_config(model, "harness").model.r_stack_sizes)
     for size in SIZES:  # every size composes into a model that builds (3 and 4 layers need their own loss weights)
-        built, _ = build(size_config(model, size))
-        assert len(built.cells) == len(size_config(model, size).model.get("stack_sizes", size_config(model, size).model.get("hidden_sizes")))
+        cfg = size_config(model, size)
+        built, _ = build(cfg)
+        assert len(built.cells) == len(cfg.model.get("stack_sizes", cfg.model.get("hidden_sizes")))
 
 
 def test_unknown_model_is_refused():

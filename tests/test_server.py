@@ -22,10 +22,7 @@ import pytest
 from bench.app import config_dir
 from bench.errors import ConfigError
 from bench.tracking import check_uri
-from conftest import QUICK, SECRET, free_port, rest, run_cli, sweep_on_server
-
-JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
-
+from conftest import JOB_QUICK, SECRET, free_port, rest, run_cli, sweep_on_server
 
 @pytest.fixture(scope="module")
 def server_sweep(server, tmp_path_factory):
