@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import glob
 import json
+import multiprocessing
 import os
 import shutil
 import signal
@@ -57,16 +58,54 @@ def make_cfg():
     return make
 
 
-def run_cli(args, cwd: Path, timeout: float = 300, env: dict | None = None) -> subprocess.CompletedProcess:
-    """`python -m bench ARGS` in `cwd`, as a user would type it."""
-    return subprocess.run(
-        [sys.executable, "-m", "bench", *args],
-        cwd=cwd,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env={**os.environ, **(env or {})},
-    )
+# `python -m bench` in a test costs 8 s of imports (lightning 5 s, mlflow 2 s) before it does
+# anything. run_cli starts each run as a child of multiprocessing's fork server, which has imported
+# the harness once: the child is a fresh process (its own pid, state, working directory, exit code)
+# that skips only the imports. A sweep on a launcher that starts processes of its own (joblib's
+# loky workers hang when started from such a child; submitit, Ray) runs in a new interpreter, as
+# do the tests that kill a run or start sweeps side by side, so the real start stays covered too.
+FORKSERVER = multiprocessing.get_context("forkserver")
+FORKSERVER.set_forkserver_preload(["conftest", "bench.app", "bench.evaluate"])
+
+
+def main_in_child(module: str, args: list[str], cwd: str, env: dict[str, str], stdout: str, stderr: str) -> None:
+    """In the forked child: what `python -m MODULE ARGS` in `cwd` with `env` does, output to files."""
+    import atexit
+    import runpy
+
+    os.chdir(cwd)
+    os.environ.clear()
+    os.environ.update(env)
+    for fd, path in ((1, stdout), (2, stderr)):
+        os.dup2(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
+    sys.stdout, sys.stderr = open(1, "w", closefd=False), open(2, "w", closefd=False)
+    sys.path.insert(0, cwd)  # as `python -m` does
+    sys.argv = [module]  # runpy sets argv[0] to the module's file
+    sys.argv += args
+    try:
+        runpy.run_module(module, run_name="__main__", alter_sys=True)
+    finally:
+        atexit._run_exitfuncs()  # multiprocessing ends its children with os._exit, which skips them
+        sys.stdout.flush()
+        sys.stderr.flush()
+
+
+def run_cli(args, cwd: Path, timeout: float = 300, env: dict | None = None, module: str = "bench") -> subprocess.CompletedProcess:
+    """`python -m MODULE ARGS` in `cwd`, as a user would type it (in a forked child, see FORKSERVER)."""
+    env = {**os.environ, **(env or {})}
+    if any(arg.startswith("hydra/launcher=") for arg in args):
+        command = [sys.executable, "-m", module, *args]
+        return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
+    with tempfile.TemporaryDirectory(prefix="bench-cli-") as folder:
+        stdout, stderr = os.path.join(folder, "stdout"), os.path.join(folder, "stderr")
+        child = FORKSERVER.Process(target=main_in_child, args=(module, list(args), str(cwd), env, stdout, stderr))
+        child.start()
+        child.join(timeout)
+        if child.exitcode is None:
+            child.kill()
+            child.join()
+            raise subprocess.TimeoutExpired([module, *args], timeout)
+        return subprocess.CompletedProcess([module, *args], child.exitcode, Path(stdout).read_text(), Path(stderr).read_text())
 
 
 def assert_same(left: dict, right: dict) -> None:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import time
 
 import mlflow
@@ -75,12 +73,12 @@ def test_afa_run_logs_everything(workdir):
     assert f"/#/experiments/{run.info.experiment_id}/runs/{run.info.run_id}?workflowType=machine_learning" in result.stdout
 
     # The logged model on another draw of its world, as a new run pointing at this one.
-    again = subprocess.run([sys.executable, "-m", "bench.evaluate", run.info.run_id, "data.seed=7"], cwd=workdir, capture_output=True, text=True, timeout=300)
+    again = run_cli([run.info.run_id, "data.seed=7"], workdir, module="bench.evaluate")
     assert again.returncode == 0, again.stderr[-3000:]
     (evaluated,) = client.search_runs([run.info.experiment_id], f"tags.evaluates_run = '{run.info.run_id}'")
     assert evaluated.data.params["data.seed"] == "7" and evaluated.data.tags["data_hash"] != tags["data_hash"]
     assert "config_hash" not in evaluated.data.tags and evaluated.data.metrics["test/mse"] > 0
-    refused = subprocess.run([sys.executable, "-m", "bench.evaluate", run.info.run_id, "model.num_gu=4"], cwd=workdir, capture_output=True, text=True, timeout=300)
+    refused = run_cli([run.info.run_id, "model.num_gu=4"], workdir, module="bench.evaluate")
     assert refused.returncode == 2 and refused.stderr.strip().splitlines()[-1].startswith("error: 'model.num_gu=4': only KEY=VALUE overrides of data.* and eval.*")
 
 

@@ -10,10 +10,7 @@ reason, unless BENCH_REQUIRE_SERVICES=1 (set by .ci/run): then they fail.
 
 from __future__ import annotations
 
-import os
 import shutil
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -78,7 +75,7 @@ def test_a_logged_model_is_evaluated_again_from_the_server_alone(server, server_
     source = next(run for run in runs if run["info"]["status"] == "FINISHED")
     run_id = source["info"]["run_id"]
     env = {"MLFLOW_TRACKING_URI": url}
-    evaluated = subprocess.run([sys.executable, "-m", "bench.evaluate", run_id], cwd=tmp_path, capture_output=True, text=True, timeout=300, env={**os.environ, **env})
+    evaluated = run_cli([run_id], tmp_path, env=env, module="bench.evaluate")
     assert evaluated.returncode == 0, evaluated.stderr[-3000:]
     assert not (tmp_path / "checkpoints").exists()
     again = rest(url, "runs/search", {"experiment_ids": [experiment["experiment_id"]], "filter": f"tags.evaluates_run = '{run_id}'"})["runs"]
