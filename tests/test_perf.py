@@ -12,7 +12,7 @@ import pytest
 from bench.app import prepare
 from bench.perf.cli import parse
 from bench.perf.render import TARGETS
-from bench.perf.workloads import SIZES, build, size_config
+from bench.perf.workloads import SIZES, Peak, build, size_config
 
 
 def test_quick_benchmark_writes_valid_json(tmp_path):
@@ -70,3 +70,14 @@ def test_unknown_model_is_refused():
     with pytest.raises(SystemExit) as error:
         parse(["--models", "prednet,vit"])
     assert error.value.code == 2
+
+
+def test_a_step_is_held_to_the_peak_of_its_own_moment():
+    """A stretch when the whole machine runs at half speed halves a step and the products beside it
+    alike: its share of the peak stays what it is (a peak taken once before would double it)."""
+    peak = Peak(n=64, samples=1, dtype="float32")
+    peak.gaps = [[200.0], [200.0], [100.0], [100.0]]  # the machine halves its speed after the first step
+    assert peak.fractions([100.0, 60.0, 50.0], between=True) == [0.5, 0.4, 0.5]  # step 2 against the median of 200 and 100
+    assert peak.fractions([100.0, 50.0], between=False) == [100.0 / 150.0, 50.0 / 150.0]  # a short step's block: first and last gaps
+    summary = peak.summary(between=True)
+    assert (summary["samples"], summary["min"], summary["max"], summary["gflop_per_s"]) == (4, 100.0, 200.0, 150.0)

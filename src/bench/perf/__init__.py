@@ -6,7 +6,7 @@ Prints a table and writes `reports/perf/perf.json` and `reports/perf/perf.md`. S
    trainable model at four sizes (workloads.SIZES: the port's minimal config, the harness
    default, 64 x 64 with 3 layers, PredNet's KITTI configuration), in fp32 and bf16-mixed side
    by side, with achieved GFLOP/s (FlopCounterMode over one step, divided by the median step
-   time) as a share of the matmul peak in the same dtype, measured just before;
+   time) as a share of the matmul peak in the same dtype, measured between the timed steps;
 2. `num_gu`, `seq_len`: AFA-PredNet's step against num_gu and PredNet's against seq_len, with
    their GFLOP/s as a share of the peak;
 3. `memory`: peak RSS of KITTI-size training, each in a subprocess of its own;

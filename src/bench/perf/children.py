@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from bench.perf.workloads import PEAK_DTYPE, matmul_peak, time_training
+from bench.perf.workloads import time_training
 
 
 def rss_gb(kilobytes: int) -> float:
@@ -37,9 +37,8 @@ def step_options(model: str, size: str, precision: str, warmup: int, repeats: in
 
 def child_step(args) -> dict:
     [precision] = args.precisions
-    peak = matmul_peak(args.matmul_n, args.matmul_samples, PEAK_DTYPE[precision])
-    result = time_training(args.model, args.size, args.warmup, args.repeats, precision, batch=args.batch)
-    return result | {"matmul_peak": peak, "peak_fraction": result["gflop_per_s"] / peak["gflop_per_s"], "rss_self_gb": vm_hwm_gb()}
+    result = time_training(args.model, args.size, args.warmup, args.repeats, precision, batch=args.batch, peak_n=args.matmul_n, peak_samples=args.matmul_samples)
+    return result | {"rss_self_gb": vm_hwm_gb()}
 
 
 # Runs a command and reports the largest RSS of its children. Linux carries the RSS high-water

@@ -38,7 +38,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--name", default="perf", help="file name stem of the outputs")
     parser.add_argument("--profile", action="append", default=[], metavar="SIZE:MODEL[:PRECISION]", help="also write torch.profiler's table of one step")
     parser.add_argument("--matmul-n", type=int, default=2048, help="matrix size of the matmul peak")
-    parser.add_argument("--matmul-samples", type=int, default=9, help="products per peak measurement (their median is the peak)")
+    parser.add_argument("--matmul-samples", type=int, default=3, help="matmul products in each gap between timed steps (workloads.Peak)")
     parser.add_argument("--batch", type=int, help="batch size at every size (default per size: 32, 32, 8, 4)")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's, all cores)")
     parser.add_argument("--port-step-s", type=float, help="the port's s/step at the port's config, timed in this sitting (for its target)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 from bench.perf.workloads import SIZES
 
 TARGETS = {  # (description, comparison, value)
-    "prednet_kitti_peak_fraction": ("PredNet KITTI fp32 >= 80% of the median fp32 matmul peak", ">=", 0.80),
+    "prednet_kitti_peak_fraction": ("PredNet KITTI fp32 >= 80% of the fp32 matmul peak measured between its steps", ">=", 0.80),
     "prednet_kitti_rss_gb": ("PredNet KITTI fp32 peak RSS <= 3.25 GB", "<=", 3.25),
     "prednet_port_over_the_port": ("PredNet at the port's config >= 2x the port's speed (--port-step-s, same sitting)", ">=", 2.0),
     "seq_len_40_over_10": ("seq_len 40 step <= 4.4x seq_len 10", "<=", 4.4),
@@ -90,14 +90,20 @@ def peaks_table(report: dict) -> list[str]:
     lines = [
         f"## Matmul peak ({peaks[0]['n']}^3 torch.mm)",
         "",
-        f"Each measurement is the median of {peaks[0]['samples']} products back to back, with their spread; a step's "
-        "share of the peak is taken against the median measured just before it, in its own dtype.",
+        f"Measured at the moments each workload ran: {peaks[0]['per_gap']} products in every gap between its timed steps, "
+        "or, for a step too short to leave the caches warm after a product, before and after its timed block. A step's share "
+        "of the peak (% of peak in the tables) is its GFLOP/s over the median of the products on either side of it, in its "
+        "own dtype; the row's share is the median over its steps. Below, each workload's products together.",
         "",
-        "| before | dtype | median GFLOP/s | quartiles | min-max | load |",
-        "| --- | --- | ---: | --- | --- | ---: |",
+        "| with | dtype | products | median GFLOP/s | quartiles | min-max | load |",
+        "| --- | --- | --- | ---: | --- | --- | ---: |",
     ]
     for p in peaks:
-        lines.append(f"| {p['before']} | {p['dtype']} | {p['gflop_per_s']:.1f} | {p['q1']:.1f}-{p['q3']:.1f} | {p['min']:.1f}-{p['max']:.1f} | {p['load']:.2f} |")
+        where = "between steps" if p["between_steps"] else "around the block"
+        lines.append(
+            f"| {p['with']} | {p['dtype']} | {p['samples']}, {where} | {p['gflop_per_s']:.1f} | {p['q1']:.1f}-{p['q3']:.1f} | "
+            f"{p['min']:.1f}-{p['max']:.1f} | {p['load']:.2f} |"
+        )
     return lines + [""]
 
 

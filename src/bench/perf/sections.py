@@ -14,7 +14,7 @@ import torch
 from hydra.utils import instantiate
 
 from bench.perf.children import run_child, step_options
-from bench.perf.workloads import PEAK_DTYPE, SIZES, build, compose_config, load, log, make_batch, matmul_peak, size_config, time_training, train_step
+from bench.perf.workloads import SIZES, build, compose_config, load, log, make_batch, size_config, time_training, train_step
 
 SUBPROCESS_SIZES = ("kitti",)  # measured in a subprocess each, which also gives the peak RSS
 
@@ -25,10 +25,13 @@ def counts(args, size: str) -> tuple[int, int]:
     return warmup, args.repeats if args.repeats is not None else SIZES[size]["repeats"]
 
 
-def adjacent_peak(args, report: dict, precision: str, before: str) -> dict:
-    peak = matmul_peak(args.matmul_n, args.matmul_samples, PEAK_DTYPE[precision])
-    report["matmul_peak"].append({**peak, "before": before})
-    return peak
+def peak_options(args) -> dict:
+    return {"peak_n": args.matmul_n, "peak_samples": args.matmul_samples}
+
+
+def add_peak(report: dict, row: dict) -> None:
+    """The row's matmul peak into the report's table of peaks."""
+    report["matmul_peak"].append({**row["matmul_peak"], "with": f"{row['model']} at {row['size']}, {row['precision']} {' '.join(row['settings'])}".strip()})
 
 
 def section_steps(args, report: dict) -> None:
@@ -37,18 +40,16 @@ def section_steps(args, report: dict) -> None:
     for size in args.sizes:
         warmup, repeats = counts(args, size)
         in_child = size in SUBPROCESS_SIZES or args.child_all
-        peaks = {} if in_child else {p: adjacent_peak(args, report, p, f"size {size}") for p in args.precisions}
         for name in args.models:
             for precision in args.precisions:
                 where = " in a subprocess" if in_child else ""
                 log(f"  step: {name} at {size}, {precision} ({warmup} warm-up + {repeats} timed){where}")
                 if in_child:
                     row = run_child("step", step_options(name, size, precision, warmup, repeats, args), timeout=3600)
-                    report["matmul_peak"].append({**row["matmul_peak"], "before": f"{name} at {size}, {precision} (subprocess)"})
                 else:
-                    row = time_training(name, size, warmup, repeats, precision, batch=args.batch)
-                    row |= {"matmul_peak": peaks[precision], "peak_fraction": row["gflop_per_s"] / peaks[precision]["gflop_per_s"]}
+                    row = time_training(name, size, warmup, repeats, precision, batch=args.batch, **peak_options(args))
                 rows.append(row)
+                add_peak(report, row)
                 log(f"    {row['step_s']:.4g} s/step, {row['seq_per_s']:.4g} seq/s, {row['gflop_per_s']:.3g} GFLOP/s ({row['peak_fraction']:.0%} of peak)")
 
 
@@ -56,16 +57,15 @@ def section_scaling(args, report: dict, key: str, model: str, setting: str, valu
     """Step time of `model` at the harness default size against one setting (num_gu or seq_len),
     each value relative to the first, with its GFLOP/s as a share of the fp32 matmul peak."""
     warmup, repeats = counts(args, "harness")
-    peak = adjacent_peak(args, report, "32-true", f"{key} section")
     rows = report.setdefault(key, [])
     for value in values:
         if setting == "seq_len":
-            row = time_training(model, "harness", warmup, repeats, batch=args.batch, seq_len=value)
+            row = time_training(model, "harness", warmup, repeats, batch=args.batch, seq_len=value, **peak_options(args))
         else:
-            row = time_training(model, "harness", warmup, repeats, settings=(f"model.{setting}={value}",), batch=args.batch)
+            row = time_training(model, "harness", warmup, repeats, settings=(f"model.{setting}={value}",), batch=args.batch, **peak_options(args))
         row[setting] = value
-        row["peak_fraction"] = row["gflop_per_s"] / peak["gflop_per_s"]
         rows.append(row)
+        add_peak(report, row)
         log(f"  {model} {setting}={value}: {row['step_s']:.4g} s/step, {row['gflop_per_step']:.3g} GFLOP/step, {row['peak_fraction']:.0%} of peak")
     for row in rows:
         row["relative"] = row["step_s"] / rows[0]["step_s"]

@@ -128,23 +128,34 @@ def count_flops(model, optimizer, frames, actions, precision: str) -> int:
 
 
 def time_training(name: str, size: str, warmup: int, repeats: int, precision: str = "32-true", settings: tuple[str, ...] = (),
-                  batch: int | None = None, seq_len: int | None = None, seed: int = 0) -> dict:  # fmt: skip
-    """Median wall and CPU seconds of a training step, after `warmup` steps (the first FLOP-counted)."""
+                  batch: int | None = None, seq_len: int | None = None, seed: int = 0,
+                  peak_n: int = 2048, peak_samples: int = 3) -> dict:  # fmt: skip
+    """Median wall and CPU seconds of a training step, after `warmup` steps (the first FLOP-counted),
+    and its GFLOP/s as a share of the matmul peak measured at the same moments (Peak)."""
     cfg = size_config(name, size, settings, batch)
     torch.manual_seed(seed)
     model, optimizer = build(cfg)
     frames, actions = make_batch(cfg, model, seq_len, seed)
     load_start = load()
-    flops = count_flops(model, optimizer, frames, actions, precision)
-    for _ in range(warmup - 1):
-        train_step(model, optimizer, frames, actions, precision)
+    peak = Peak(peak_n, peak_samples, PEAK_DTYPE[precision])
+    for index in range(warmup):
+        warm = time.perf_counter()
+        if index == 0:
+            flops = count_flops(model, optimizer, frames, actions, precision)
+        else:
+            train_step(model, optimizer, frames, actions, precision)
+    between = time.perf_counter() - warm > 10 * peak.product_s  # else the products would cool the caches of every step
+    peak.gap()
     walls, cpus = [], []
-    for _ in range(repeats):
+    for index in range(repeats):
         wall, cpu = time.perf_counter(), time.process_time()
         train_step(model, optimizer, frames, actions, precision)
         walls.append(time.perf_counter() - wall)
         cpus.append(time.process_time() - cpu)
+        if between or index == repeats - 1:
+            peak.gap()
     step = median(walls)
+    gflops = [flops / 1e9 / wall for wall in walls]
     return {
         "model": name, "size": size, "precision": precision, "settings": list(settings),
         "batch": frames.shape[0], "seq_len": frames.shape[1], "frame": "x".join(map(str, frames.shape[2:])),
@@ -154,29 +165,49 @@ def time_training(name: str, size: str, warmup: int, repeats: int, precision: st
         "cpu_s": median(cpus), "cpu_per_wall": median(cpus) / step,
         "seq_per_s": frames.shape[0] / step,
         "gflop_per_step": flops / 1e9, "gflop_per_s": flops / 1e9 / step,
+        "matmul_peak": peak.summary(between), "peak_fraction": median(peak.fractions(gflops, between)),
         "load_start": load_start, "load_end": load(),
     }  # fmt: skip
 
 
-def matmul_peak(n: int = 2048, samples: int = 9, dtype: str = "float32") -> dict:
-    """torch.mm GFLOP/s at n^3: the median of `samples` products taken one after another, after
-    two warm-up ones, with their spread. The median is the peak: on a machine whose products
-    scatter by 2x within seconds, the fastest is an outlier that no step time can be held to."""
-    generator = torch.Generator().manual_seed(0)
-    a = torch.randn(n, n, generator=generator).to(getattr(torch, dtype))
-    b = torch.randn(n, n, generator=generator).to(a.dtype)
-    out = torch.empty(n, n, dtype=a.dtype)
-    rates = []
-    for i in range(samples + 2):
+class Peak:
+    """The matmul peak at the moments a workload runs: `samples` torch.mm products of n^3 in each
+    gap between its timed steps (a step long next to a product), or before and after the whole
+    timed block (a short one). A step's share of the peak is taken against the median of the gaps
+    on either side of it, so a moment when the whole machine runs slower slows both alike. One
+    peak taken before a workload could not see such a moment: on this project's shared machines
+    whole stretches of seconds ran at half speed (perf.json of 2026-12-16, a "126% of peak" row)."""
+
+    def __init__(self, n: int, samples: int, dtype: str):
+        generator = torch.Generator().manual_seed(0)
+        self.a = torch.randn(n, n, generator=generator).to(getattr(torch, dtype))
+        self.b = torch.randn(n, n, generator=generator).to(self.a.dtype)
+        self.out = torch.empty(n, n, dtype=self.a.dtype)
+        self.n, self.samples, self.dtype, self.gaps = n, samples, dtype, []
+        self.product()  # warm-up
+        self.product_s = 2 * n**3 / self.product() / 1e9
+
+    def product(self) -> float:
+        """GFLOP/s of one product."""
         start = time.perf_counter()
-        torch.mm(a, b, out=out)
-        if i >= 2:
-            rates.append(2 * n**3 / (time.perf_counter() - start) / 1e9)
-    quartiles = statistics.quantiles(rates, n=4) if len(rates) > 1 else rates * 3
-    return {
-        "n": n, "dtype": dtype, "samples": samples, "gflop_per_s": median(rates),
-        "min": min(rates), "max": max(rates), "q1": quartiles[0], "q3": quartiles[2], "load": load(),
-    }  # fmt: skip
+        torch.mm(self.a, self.b, out=self.out)
+        return 2 * self.n**3 / (time.perf_counter() - start) / 1e9
+
+    def gap(self) -> None:
+        self.gaps.append([self.product() for _ in range(self.samples)])
+
+    def fractions(self, gflops: list[float], between: bool) -> list[float]:
+        """Each step's GFLOP/s over the median of the gaps next to it."""
+        around = [self.gaps[i] + self.gaps[i + 1] for i in range(len(gflops))] if between else [self.gaps[0] + self.gaps[-1]] * len(gflops)
+        return [rate / median(rates) for rate, rates in zip(gflops, around)]
+
+    def summary(self, between: bool) -> dict:
+        rates = [rate for gap in self.gaps for rate in gap]
+        quartiles = statistics.quantiles(rates, n=4) if len(rates) > 1 else rates * 3
+        return {
+            "n": self.n, "dtype": self.dtype, "samples": len(rates), "per_gap": self.samples, "between_steps": between,
+            "gflop_per_s": median(rates), "min": min(rates), "max": max(rates), "q1": quartiles[0], "q3": quartiles[2], "load": load(),
+        }  # fmt: skip
 
 
 PEAK_DTYPE = {"32-true": "float32", "bf16-mixed": "bfloat16"}  # what a precision's convolutions run in
