@@ -91,7 +91,7 @@ def peaks_table(report: dict) -> list[str]:
         f"## Matmul peak ({peaks[0]['n']}^3 torch.mm)",
         "",
         f"Measured at the moments each workload ran: {peaks[0]['per_gap']} products in every gap between its timed steps, "
-        "or, for a step too short to leave the caches warm after a product, before and after its timed block. A step's share "
+        "or, for a step shorter than ten products (which each product would find with cold caches), before and after its timed block. A step's share "
         "of the peak (% of peak in the tables) is its GFLOP/s over the median of the products on either side of it, in its "
         "own dtype; the row's share is the median over its steps. Below, each workload's products together.",
         "",

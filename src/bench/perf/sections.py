@@ -29,9 +29,9 @@ def peak_options(args) -> dict:
     return {"peak_n": args.matmul_n, "peak_samples": args.matmul_samples}
 
 
-def add_peak(report: dict, row: dict) -> None:
+def add_peak(report: dict, row: dict, setting: str = "") -> None:
     """The row's matmul peak into the report's table of peaks."""
-    report["matmul_peak"].append({**row["matmul_peak"], "with": f"{row['model']} at {row['size']}, {row['precision']} {' '.join(row['settings'])}".strip()})
+    report["matmul_peak"].append({**row["matmul_peak"], "with": f"{row['model']} at {row['size']}, {row['precision']} {setting}".strip()})
 
 
 def section_steps(args, report: dict) -> None:
@@ -65,7 +65,7 @@ def section_scaling(args, report: dict, key: str, model: str, setting: str, valu
             row = time_training(model, "harness", warmup, repeats, settings=(f"model.{setting}={value}",), batch=args.batch, **peak_options(args))
         row[setting] = value
         rows.append(row)
-        add_peak(report, row)
+        add_peak(report, row, f"{setting}={value}")
         log(f"  {model} {setting}={value}: {row['step_s']:.4g} s/step, {row['gflop_per_step']:.3g} GFLOP/step, {row['peak_fraction']:.0%} of peak")
     for row in rows:
         row["relative"] = row["step_s"] / rows[0]["step_s"]
