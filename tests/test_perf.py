@@ -4,13 +4,14 @@ asserted), and it times the models the harness builds."""
 from __future__ import annotations
 
 import json
+import statistics
 import subprocess
 import sys
 
 import pytest
 
 from bench.app import prepare
-from bench.perf.cli import parse
+from bench.perf.cli import main, parse
 from bench.perf.render import TARGETS
 from bench.perf.workloads import SIZES, Peak, build, size_config
 
@@ -81,3 +82,34 @@ def test_a_step_is_held_to_the_peak_of_its_own_moment():
     assert peak.fractions([100.0, 50.0], between=False) == [100.0 / 150.0, 50.0 / 150.0]  # a short step's block: first and last gaps
     summary = peak.summary(between=True)
     assert (summary["samples"], summary["min"], summary["max"], summary["gflop_per_s"]) == (4, 100.0, 200.0, 150.0)
+
+
+FAKE_PORT = """
+import torch
+class PredNet(torch.nn.Module):  # the port's interface (zcrwind/PredNet_pytorch), not its model
+    def __init__(self, stack_sizes, R_stack_sizes, A_filter_sizes, Ahat_filter_sizes, R_filter_sizes, output_mode, data_format, return_sequences):
+        super().__init__()
+        assert output_mode == "error" and len(A_filter_sizes) == len(stack_sizes) - 1
+        self.conv = torch.nn.Conv2d(stack_sizes[0], len(stack_sizes), 3, padding=1)
+    def get_initial_states(self, input_shape):
+        return [torch.zeros(input_shape[0], 1)]
+    def forward(self, frames, states):
+        return [self.conv(frames[:, t]).mean(dim=(2, 3)) + states[0] for t in range(frames.shape[1])]
+"""
+
+
+def test_the_port_is_timed_in_turn_with_prednet_and_feeds_its_target(tmp_path):
+    port = tmp_path / "port"
+    port.mkdir()
+    (port / "prednet.py").write_text(FAKE_PORT)
+    report = main(["--sections", "port", "--port", str(port), "--repeats", "2", "--out", str(tmp_path)])
+    row = report["port"]
+    assert len(row["steps_s"]["port"]) == len(row["steps_s"]["bench"]) == 2 and (row["batch"], row["seq_len"]) == (32, 10)
+    assert row["ratio"] == statistics.median(p / b for p, b in zip(row["steps_s"]["port"], row["steps_s"]["bench"]))  # pair by pair
+    (target,) = [t for t in report["targets"] if t["target"] == "prednet_port_over_the_port"]
+    assert target["value"] == row["ratio"]
+    assert "## The port side by side" in (tmp_path / "perf.md").read_text()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    failed = main(["--sections", "port", "--port", str(empty), "--out", str(tmp_path)])
+    assert "no prednet.py there" in failed["errors"]["port"]

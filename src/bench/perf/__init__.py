@@ -2,6 +2,8 @@
 
 Prints a table and writes `reports/perf/perf.json` and `reports/perf/perf.md`. Sections:
 
+0. `port` (with `--port DIR`, a checkout of zcrwind/PredNet_pytorch with NOTES.md's CPU patches):
+   PredNet at the port's config against the port, a step of each in turn in this process;
 1. `steps`: training-step throughput (forward + backward + Adam step, sequences/s) of every
    trainable model at four sizes (workloads.SIZES: the port's minimal config, the harness
    default, 64 x 64 with 3 layers, PredNet's KITTI configuration), in fp32 and bf16-mixed side

@@ -13,13 +13,13 @@ from pathlib import Path
 import torch
 
 import bench.perf
-from bench.perf import harness, sections
+from bench.perf import harness, port, sections
 from bench.perf.children import child_step
 from bench.perf.render import evaluate_targets, markdown
 from bench.perf.workloads import DEFAULT_MODELS, MODELS, PRECISIONS, SIZES, bf16_support, cpuinfo, load, log
 
 RUNNERS = {  # in this order: memory reuses the steps' subprocess rows
-    "steps": sections.section_steps, "num_gu": sections.section_num_gu, "seq_len": sections.section_seq_len,
+    "port": port.section_port, "steps": sections.section_steps, "num_gu": sections.section_num_gu, "seq_len": sections.section_seq_len,
     "memory": sections.section_memory, "generation": sections.section_generation,
     "harness": harness.section_harness, "sweep": harness.section_sweep,
 }  # fmt: skip
@@ -41,7 +41,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--matmul-samples", type=int, default=3, help="matmul products in each gap between timed steps (workloads.Peak)")
     parser.add_argument("--batch", type=int, help="batch size at every size (default per size: 32, 32, 8, 4)")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's, all cores)")
-    parser.add_argument("--port-step-s", type=float, help="the port's s/step at the port's config, timed in this sitting (for its target)")
+    parser.add_argument("--port", metavar="DIR", help="a checkout of zcrwind/PredNet_pytorch (NOTES.md's CPU patches): time it against PredNet, steps in turn")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     parser.add_argument("--child-all", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--result", help=argparse.SUPPRESS)
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> dict | None:
             "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "platform": platform.platform(),
             "load_start": load(), "loadavg_start": list(os.getloadavg()),
-            "sizes": {name: SIZES[name] for name in args.sizes}, "batch": args.batch, "port_step_s": args.port_step_s,
+            "sizes": {name: SIZES[name] for name in args.sizes}, "batch": args.batch,
         },
         "matmul_peak": [],
         "sections_s": {},

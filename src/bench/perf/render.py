@@ -7,7 +7,7 @@ from bench.perf.workloads import SIZES
 TARGETS = {  # (description, comparison, value)
     "prednet_kitti_peak_fraction": ("PredNet KITTI fp32 >= 80% of the fp32 matmul peak measured between its steps", ">=", 0.80),
     "prednet_kitti_rss_gb": ("PredNet KITTI fp32 peak RSS <= 3.25 GB", "<=", 3.25),
-    "prednet_port_over_the_port": ("PredNet at the port's config >= 2x the port's speed (--port-step-s, same sitting)", ">=", 2.0),
+    "prednet_port_over_the_port": ("PredNet at the port's config >= 2x the port's speed (--port, steps in turn)", ">=", 2.0),
     "seq_len_40_over_10": ("seq_len 40 step <= 4.4x seq_len 10", "<=", 4.4),
     "mlflow_share": ("MLflow logging < 5% of a default run", "<", 0.05),
     "sweep_speedup": ("4-job sweep n_jobs=2 >= 1.6x faster than n_jobs=1", ">=", 1.6),
@@ -22,9 +22,8 @@ def measured(report: dict) -> dict[str, float]:
     memory = {(row["model"], row["size"], row["precision"]): row for row in report.get("memory", [])}
     if ("prednet", "kitti", "32-true") in memory:
         values["prednet_kitti_rss_gb"] = memory["prednet", "kitti", "32-true"]["rss_children_gb"]
-    port_step = report["meta"].get("port_step_s")
-    if port_step and ("prednet", "port", "32-true") in steps:
-        values["prednet_port_over_the_port"] = port_step / steps["prednet", "port", "32-true"]["step_s"]
+    if "port" in report:
+        values["prednet_port_over_the_port"] = report["port"]["ratio"]
     lengths = {row["seq_len"]: row["step_s"] for row in report.get("seq_len", [])}
     if 10 in lengths and 40 in lengths:
         values["seq_len_40_over_10"] = lengths[40] / lengths[10]
@@ -147,6 +146,24 @@ def scaling_table(report: dict, key: str, setting: str, title: str) -> list[str]
     return lines + [""]
 
 
+def port_table(report: dict) -> list[str]:
+    if "port" not in report:
+        return []
+    p = report["port"]
+    return [
+        "## The port side by side (zcrwind/PredNet_pytorch, `--port`)",
+        "",
+        f"PredNet at the port's config, fp32, batch {p['batch']} x T {p['seq_len']}: a step of the port, then one of bench "
+        f"(the order alternating), {p['repeats']} pairs after 3 warm-up pairs, in one process. Parameters: port "
+        f"{p['port_params']}, bench {p['bench_params']}.",
+        "",
+        "| port s/step | bench s/step | port / bench, median of the pairs |",
+        "| ---: | ---: | ---: |",
+        f"| {p['port_step_s']:.4g} | {p['bench_step_s']:.4g} | {p['ratio']:.3g}x |",
+        "",
+    ]
+
+
 def generation_table(report: dict) -> list[str]:
     rows = report.get("generation", [])
     if not rows:
@@ -223,7 +240,7 @@ def targets_table(report: dict) -> list[str]:
 
 def markdown(report: dict) -> str:
     return "\n".join(
-        header(report) + peaks_table(report) + steps_table(report)
+        header(report) + peaks_table(report) + steps_table(report) + port_table(report)
         + scaling_table(report, "afa_num_gu", "num_gu", "AFA-PredNet against num_gu (harness size, 16 channels per unit)")
         + scaling_table(report, "seq_len", "seq_len", "PredNet against seq_len (harness size)")
         + generation_table(report) + harness_tables(report) + memory_table(report) + targets_table(report)
