@@ -81,10 +81,13 @@ def main(argv: list[str] | None = None) -> dict | None:
         return None
 
     started = time.time()
+    command = " ".join(sys.argv[1:] if argv is None else argv)
+    if args.port:
+        command = command.replace(args.port, "PORT_DIR")  # a committed report holds no local path
     report = {
         "meta": {
             "started": time.strftime("%Y-%m-%d %H:%M:%S %z", time.localtime(started)),
-            "command": "python -m bench.perf " + " ".join(sys.argv[1:] if argv is None else argv),
+            "command": "python -m bench.perf " + command,
             "cores": os.cpu_count(), "cpu": cpuinfo("model name") or platform.processor() or "unknown CPU", "bf16": bf16_support(),
             "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "platform": platform.platform(),
