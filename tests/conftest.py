@@ -80,8 +80,7 @@ def main_in_child(module: str, args: list[str], cwd: str, env: dict[str, str], s
         os.dup2(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC), fd)
     sys.stdout, sys.stderr = open(1, "w", closefd=False), open(2, "w", closefd=False)
     sys.path.insert(0, cwd)  # as `python -m` does
-    sys.argv = [module]  # runpy sets argv[0] to the module's file
-    sys.argv += args
+    sys.argv = [module, *args]  # runpy sets argv[0] to the module's file
     try:
         runpy.run_module(module, run_name="__main__", alter_sys=True)
     finally:

@@ -25,7 +25,7 @@ def port_step(folder: str, frames: torch.Tensor, r_stack_sizes: list[int]):
     spec = importlib.util.spec_from_file_location("port_prednet", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    batch, steps, channels = frames.shape[:3]
+    steps, channels = frames.shape[1:3]
     layers = len(r_stack_sizes)
     stack_sizes = (channels, *r_stack_sizes[1:])
     net = module.PredNet(stack_sizes, tuple(r_stack_sizes), (3,) * (layers - 1), (3,) * layers, (3,) * layers,
@@ -55,7 +55,10 @@ def section_port(args, report: dict) -> None:
     model, optimizer = build(cfg)
     frames, actions = make_batch(cfg, model)
     port, port_params = port_step(args.port, frames, list(cfg.model.r_stack_sizes))
-    bench = lambda: train_step(model, optimizer, frames, actions)  # noqa: E731
+
+    def bench() -> None:
+        train_step(model, optimizer, frames, actions)
+
     repeats = args.repeats or 30
     walls = {"port": [], "bench": []}
     for index in range(3 + repeats):  # 3 warm-up steps each

@@ -128,8 +128,7 @@ def count_flops(model, optimizer, frames, actions, precision: str) -> int:
 
 
 def time_training(name: str, size: str, warmup: int, repeats: int, precision: str = "32-true", settings: tuple[str, ...] = (),
-                  batch: int | None = None, seq_len: int | None = None, seed: int = 0,
-                  peak_n: int = 2048, peak_samples: int = 3) -> dict:  # fmt: skip
+                  batch: int | None = None, seq_len: int | None = None, seed: int = 0, *, peak_n: int, peak_samples: int) -> dict:  # fmt: skip
     """Median wall and CPU seconds of a training step, after `warmup` steps (the first FLOP-counted),
     and its GFLOP/s as a share of the matmul peak measured at the same moments (Peak)."""
     cfg = size_config(name, size, settings, batch)
@@ -176,7 +175,7 @@ class Peak:
     timed block (a short one). A step's share of the peak is taken against the median of the gaps
     on either side of it, so a moment when the whole machine runs slower slows both alike. One
     peak taken before a workload could not see such a moment: on this project's shared machines
-    whole stretches of seconds ran at half speed (perf.json of 2026-12-16, a "126% of peak" row)."""
+    whole stretches of seconds ran at half speed (an earlier report had a "126% of peak" row)."""
 
     def __init__(self, n: int, samples: int, dtype: str):
         generator = torch.Generator().manual_seed(0)
