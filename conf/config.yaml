@@ -13,8 +13,14 @@ defaults:
 
 seed: 0        # data generation, initialisation and shuffling
 force: false   # rerun a configuration that already has a FINISHED run
+reuse: same_code   # same_code: skip to (or resume) only a run of this code_version; any_code: any earlier run
 threads: null  # torch threads per run; null leaves torch's default (all cores)
 checkpoint_dir: checkpoints   # last/best checkpoints per config_hash; a killed run resumes from here
+report:
+  # The contrasts a sweep's report scores, paired by seed (bench.report): 'A / B' names two
+  # configurations or parts of their names ('afa / prednet', 'num_gu=4 / num_gu=2', '* / copy-last').
+  # null: every configuration against copy-last, then every pair. Presets declare theirs.
+  contrasts: null
 
 hydra:
   callbacks:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 
@@ -130,6 +131,8 @@ BAD_INPUTS = [
     (["train.extrap_start=10"], "train.extrap_start=10 must be at least 1 and below data.seq_len=10: use the number of true frames"),
     (["train.extrap_start=2", "train.extrap_from_epoch=-1"], "train.extrap_from_epoch=-1 is invalid: use 0 or more"),
     (["model=convlstm", "model.readout=tanh"], "model.readout='tanh' is unknown: use one of clip, sigmoid"),
+    (["+model.num_gus=4"], "model.num_gus=4 is not a setting of models.afa_prednet.AFAPredNet: did you mean model.num_gu?"),
+    (["+data.polcy=sticky"], "data.polcy='sticky' is not a setting of data.minimal.MinimalDataModule: did you mean data.policy?"),
     (["data.height=9"], "model.height=9 does not divide by 2^(layers-1) = 2"),
     (["model.stack_sizes=[1,16,32]"], "model.stack_sizes=[1, 16, 32] and r_stack_sizes=[16, 16] differ in length"),
     (["model.stack_sizes=[3,16]"], "model.stack_sizes[0]=3 must equal the data's channel count (1): set model.stack_sizes[0]=1"),
@@ -171,6 +174,8 @@ def test_unreachable_server_answers_within_30_s(make_cfg):
         (["seed=abc"], "error: seed='abc' is invalid: use a whole number from 0 to 4294967295, e.g. seed=0"),
         (["threads=0"], "error: threads=0 is invalid: use a whole number of torch threads (1 or more)"),
         (["force=maybe"], "error: force='maybe' is invalid: use force=true"),
+        (["reuse=maybe"], "error: reuse='maybe' is unknown: use reuse=same_code (skip to or resume only a run of this code_version) or reuse=any_code"),
+        (["+model.nonexistent=1"], "error: model.nonexistent=1 is not a setting of models.afa_prednet.AFAPredNet: use a key of its conf/model/ file"),
     ],
 )
 def test_bad_input_on_the_command_line(workdir, args, line):
@@ -186,3 +191,54 @@ def test_hydra_full_error_shows_the_traceback(workdir):
     assert result.returncode != 0
     assert "Traceback" in result.stderr and "num_gu=0 is invalid" in result.stderr
     assert not (workdir / "mlflow.db").exists()
+
+
+def buggy(function, error: Exception):
+    """`function` (a constructor or a world's generate) with a bug: it raises `error` after doing its work."""
+
+    @functools.wraps(function)
+    def broken(*args, **kwargs):
+        function(*args, **kwargs)
+        raise error
+
+    return broken
+
+
+@pytest.mark.parametrize("error", [ValueError("invalid literal for int() with base 10: 'x'"), TypeError("unsupported operand"), ZeroDivisionError("division by zero")])
+def test_a_bug_in_a_model_is_not_a_bad_setting(make_cfg, monkeypatch, error):
+    """Only a component's own check (models.SettingError, data.SettingError) is a bad setting; a
+    ValueError or TypeError from inside its constructor is a bug, and propagates as itself."""
+    from models.afa_prednet import AFAPredNet
+
+    monkeypatch.setattr(AFAPredNet, "__init__", buggy(AFAPredNet.__init__, error))
+    with pytest.raises(type(error)) as raised:
+        prepare(make_cfg([]))
+    assert raised.value is error and not isinstance(raised.value, ConfigError)
+
+
+def test_a_bug_while_generating_the_data_is_not_a_bad_setting(make_cfg, monkeypatch):
+    from data.minimal import MinimalDataModule
+
+    bug = ValueError("operands could not be broadcast together with shapes (4,) (5,)")
+    monkeypatch.setattr(MinimalDataModule, "generate", buggy(MinimalDataModule.generate, bug))
+    with pytest.raises(ValueError) as raised:
+        prepare(make_cfg([]))
+    assert raised.value is bug
+
+
+def test_a_bug_on_the_command_line_shows_its_traceback(workdir):
+    """A model whose constructor has a bug (an internal ValueError): the run ends with the traceback
+    down to the faulty line and exit code 1, not with a one-line `error: model....` and exit code 2."""
+    (workdir / "buggy.py").write_text(
+        "from models.afa_prednet import AFAPredNet\n\n\n"
+        "class Buggy(AFAPredNet):\n"
+        "    def __init__(self, **kwargs):\n"
+        "        super().__init__(**kwargs)\n"
+        "        int('not a number')  # the bug\n"
+    )
+    result = run_cli(["model._target_=buggy.Buggy", *QUICK], workdir, timeout=120)
+    assert result.returncode == 1, result.stderr[-2000:]
+    assert "Traceback (most recent call last)" in result.stderr and "int('not a number')  # the bug" in result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("Set the environment variable HYDRA_FULL_ERROR=1")
+    assert "ValueError: invalid literal for int() with base 10: 'not a number'" in result.stderr
+    assert "error: model." not in result.stderr and not (workdir / "mlflow.db").exists()

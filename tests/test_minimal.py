@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
+import yaml
 
+from data import SettingError
 from data.datamodule import SPLITS
-from data.minimal import MinimalDataModule
+from data.minimal import POLICIES, SHARES, MinimalDataModule
 
 
 def world(**overrides):
@@ -57,33 +61,83 @@ def test_policies():
     assert 0.4 < random.mean() < 0.6  # both actions, i.i.d.
 
 
-def sequences(data: dict[str, torch.Tensor]) -> list[bytes]:
-    """Each sequence's frames and actions together, as bytes: one entry per row."""
-    return [f.numpy().tobytes() + a.numpy().tobytes() for f, a in zip(data["frames"], data["actions"])]
+def starts(data: dict[str, torch.Tensor]) -> np.ndarray:
+    """Each sequence's start cell as one index, row * width + col."""
+    return data["frames"][:, 0].flatten(1).argmax(-1).numpy()
 
 
-def shared(left: dict[str, torch.Tensor], right: dict[str, torch.Tensor]) -> float:
-    """Fraction of `left`'s sequences (frames and actions together) that also occur in `right`."""
-    others = set(sequences(right))
-    return float(np.mean([row in others for row in sequences(left)]))
+def sequences(data: dict[str, torch.Tensor]) -> set[bytes]:
+    """The distinct sequences of a split: start cell and the actions a_0..a_{T-2} that make its frames
+    (a_{T-1} makes none), read from the frames and actions themselves."""
+    actions = data["actions"].argmax(-1).numpy()[:, :-1]
+    return {np.concatenate([[start], row]).tobytes() for start, row in zip(starts(data), actions)}
 
 
-def test_seeded_and_splits_disjoint():
-    even = {"train": 64, "val": 64, "test": 64}  # equal sizes: splits drawn from one seed would be copies
-    first, again, other = world(num_sequences=even), world(num_sequences=even), world(num_sequences=even, seed=1)
+def counterfactual_sequences(data: dict[str, torch.Tensor]) -> set[bytes]:
+    """The sequences the counterfactuals ask about: a_{T-2} replaced by cf_actions."""
+    actions = data["actions"].argmax(-1).numpy()[:, :-1]
+    actions[:, -1] = data["cf_actions"].argmax(-1).numpy()
+    return {np.concatenate([[start], row]).tobytes() for start, row in zip(starts(data), actions)}
+
+
+def default_world(seed: int, **overrides) -> MinimalDataModule:
+    """The world at conf/data/minimal.yaml's settings (sizes included)."""
+    conf = yaml.safe_load((Path(__file__).parents[1] / "conf" / "data" / "minimal.yaml").read_text())
+    settings = {key: value for key, value in conf.items() if key not in ("_target_", "seed")}
+    return world(**{**settings, "seed": seed, **overrides})
+
+
+def test_seeded():
+    first, again, other = world(), world(), world(seed=1)
     for split in SPLITS:  # the same seed gives every split again, every key and row bit for bit
         assert first.splits[split].keys() == again.splits[split].keys()
         for key in first.splits[split]:
             assert torch.equal(first.splits[split][key], again.splits[split][key]), (split, key)
     assert first.data_hash == again.data_hash != other.data_hash
-    assert world().data_hash == world().data_hash != world(seed=1).data_hash
-    # By chance a sequence (one of 8 * 12 starts times 2**10 action rows, a_{T-1} included) is among
-    # 64 others with probability 64 / 98304 < 0.1%; a split drawn from another's seed shares 100%.
+
+
+@pytest.mark.parametrize("policy", POLICIES)
+@pytest.mark.parametrize("seed", range(5))
+def test_splits_share_no_sequence_at_the_default_sizes(seed, policy):
+    # Drawn independently, 13-23 of the 512 test sequences and 5-13 of the 256 validation ones were
+    # copies of a training sequence (seeds 0-4, random policy; with `constant` all of them).
+    module = default_world(seed, policy=policy)
+    assert {split: len(module.splits[split]["frames"]) for split in SPLITS} == module.num_sequences
+    seen = {split: sequences(module.splits[split]) for split in SPLITS}
+    asked = {split: counterfactual_sequences(module.splits[split]) for split in SPLITS}
     for left in SPLITS:
         for right in SPLITS:
             if left != right:
-                assert shared(first.splits[left], first.splits[right]) < 0.05, (left, right)
-            assert shared(other.splits[left], first.splits[right]) < 0.05, ("seed 1", left, "seed 0", right)
+                assert not seen[left] & seen[right], (left, right, len(seen[left] & seen[right]))
+                assert not asked[left] & seen[right], ("counterfactuals of", left, right, len(asked[left] & seen[right]))
+
+
+def test_each_split_keeps_to_its_share_of_sequence_space():
+    module = default_world(0)
+    for split in SPLITS:
+        data = module.splits[split]
+        start = np.stack(np.divmod(starts(data), module.width), axis=1)
+        low, high = SHARES[split]
+        u = module.sequence_u(start, data["actions"].argmax(-1).numpy())
+        assert ((low <= u) & (u < high)).all(), split
+    # The shares are of sequence space: over uniformly drawn sequences u is uniform, and another
+    # seed partitions it anew.
+    rng = np.random.default_rng(0)
+    start, actions = np.stack([rng.integers(8, size=100_000), rng.integers(12, size=100_000)], axis=1), rng.integers(2, size=(100_000, 10))
+    u = module.sequence_u(start, actions)
+    assert np.allclose([np.mean(u < 0.8), np.mean((0.8 <= u) & (u < 0.9))], [0.8, 0.1], atol=0.005)
+    assert np.mean((u < 0.8) == (default_world(1).sequence_u(start, actions) < 0.8)) < 0.7
+
+
+def test_the_other_splits_sizes_leave_a_split_as_it_is():
+    small, large = world(num_sequences={"train": 16, "val": 8, "test": 8}), world(num_sequences={"train": 16, "val": 64, "test": 512})
+    for key in small.splits["train"]:
+        assert torch.equal(small.splits["train"][key], large.splits["train"][key]), key
+
+
+def test_a_world_too_small_to_split_says_so():
+    with pytest.raises(SettingError, match=r"num_sequences\.\w+=\d+: only 0 of \d+ .* this world has 2 distinct sequences .*policy=constant"):
+        world(height=1, width=1, seq_len=2, policy="constant")
 
 
 def test_example_sequences_pass_through_the_centre():

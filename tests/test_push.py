@@ -5,6 +5,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+import pybullet
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
@@ -38,7 +39,8 @@ def test_shapes_ranges_and_colour(generated):
         data, n, t = generated.splits[split], count * windows, TINY["seq_len"]
         assert data["frames"].shape == (n, t, 3, 16, 16) and data["cf_frames"].shape == (n, 3, 16, 16)
         assert data["actions"].shape == (n, t, 2) and data["cf_actions"].shape == (n, 2)
-        assert data["subset/contact"].shape == (n, t) and data["subset/contact"].dtype == torch.bool
+        for subset in ("subset/contact", "subset/moved"):
+            assert data[subset].shape == (n, t) and data[subset].dtype == torch.bool
         for key in ("frames", "cf_frames"):
             assert data[key].min() >= 0 and data[key].max() <= 1
         assert data["actions"].abs().max() <= 1 and data["cf_actions"].abs().max() <= 1
@@ -46,7 +48,7 @@ def test_shapes_ranges_and_colour(generated):
     spread = frames.amax(dim=2) - frames.amin(dim=2)  # per pixel, across R, G, B
     assert (spread.flatten(2).amax(-1) > 0.5).all(), "every frame shows a coloured object"
     assert (frames[:, 1:] != frames[:, :-1]).any(dim=(2, 3, 4)).float().mean() > 0.9, "the arm moves"
-    assert sorted(generated.subsets) == ["contact"]
+    assert sorted(generated.subsets) == ["contact", "moved"]
 
 
 def test_contact_flags_mark_the_frames_a_push_made(generated):
@@ -63,6 +65,71 @@ def test_contact_flags_mark_the_frames_a_push_made(generated):
         assert sim.positions()[0, 0] > start[0] + 0.08, "the box was pushed along +x"
         sim.reset([thing], np.array([[0.1, 0.1]]), np.array([0.0]), np.array([-0.1, -0.1]))
         assert not any(sim.step(np.array([0.0, -1.0])) for _ in range(3)), "no object below the tip's path"
+
+
+def test_moved_flags_mark_the_frames_in_which_a_step_moved_an_object(generated, tmp_path, monkeypatch):
+    """subset/moved[t + 1] is exactly: step t moved an object seen in the frame (centre within
+    +-VIEW/2 before or after) by more than MOVED in the table plane. The objects' positions are
+    recorded here around every step of the episodes (not reset's settling steps, not the probes)."""
+    steps, busy = [], []  # steps: per episode, (before, after) of each step
+    step, reset, probe = push.Simulator.step, push.Simulator.reset, push.Simulator.probe
+
+    def recorded_step(self, action):
+        before = self.positions()
+        touched = step(self, action)
+        if not busy:
+            steps[-1].append((before, self.positions()))
+        return touched
+
+    def unrecorded(method, new_episode=False):
+        def run(self, *args):
+            busy.append(True)
+            try:
+                return method(self, *args)
+            finally:
+                busy.pop()
+                if new_episode:
+                    steps.append([])
+        return run
+
+    monkeypatch.setattr(push.Simulator, "step", recorded_step)
+    monkeypatch.setattr(push.Simulator, "reset", unrecorded(reset, new_episode=True))
+    monkeypatch.setattr(push.Simulator, "probe", unrecorded(probe))
+    module = tiny(tmp_path)  # workers=1: the episodes run in this process
+    module.setup()
+    flags = torch.cat([module.episode_data[split]["subset/moved"] for split in ("train", "val", "test")]).numpy()
+    assert len(steps) == len(flags) and all(len(episode) == TINY["episode_length"] for episode in steps)
+    expected = np.zeros_like(flags)
+    for e, episode in enumerate(steps):
+        for t, (before, after) in enumerate(episode[:-1]):  # step t makes x_{t+1}; the last makes no frame
+            seen = (np.abs(before) <= push.VIEW / 2).all(axis=1) | (np.abs(after) <= push.VIEW / 2).all(axis=1)
+            expected[e, t + 1] = bool((np.linalg.norm(after - before, axis=1)[seen] > push.MOVED).any())
+    assert expected.any() and not expected.all()
+    assert np.array_equal(flags, expected), f"{(flags != expected).sum()} of {flags.size} flags differ"
+    for split in module.splits:  # recording changed nothing
+        assert_same(module.splits[split], generated.splits[split])
+    assert 0.1 < generated.moved_share() < 0.9
+    assert generated.moved_share("test") == float(torch.from_numpy(expected[-1:, 1:]).float().mean())
+
+
+def test_moved_and_contact_are_different_subsets():
+    """Neither holds the other: a touch in passing moves nothing, and an object sliding on after a
+    push moves with no touch (12% and 3% of the default world's frames at seed 0)."""
+    thing = push.Thing("box", 0.03, push.COLOURS[0], 0.3)
+    with push.Simulator(16, 16, 1) as sim:
+        sim.reset([thing], np.array([[0.0, 0.0]]), np.array([0.0]), np.array([-0.046, -0.09]))  # 1 mm from the box's side
+        grazes = []
+        for _ in range(6):  # the tip slides past the box along +y
+            before = sim.positions()
+            grazes.append((sim.step(np.array([0.0, 1.0])), push.displacement(before, sim.positions())))
+        assert any(touched for touched, _ in grazes), "it touches the box"
+        assert max(moved for _, moved in grazes) < push.MOVED / 10, "and moves it by less than a tenth of MOVED"
+        sim.reset([thing], np.array([[0.0, 0.0]]), np.array([0.0]), np.array([-0.1, -0.1]))
+        pybullet.resetBaseVelocity(sim.objects[0], [0.5, 0.0, 0.0], physicsClientId=sim.client)  # flung by a push
+        before = sim.positions()
+        assert not sim.step(np.zeros(2)), "the tip stands still, away from the box"
+        assert push.displacement(before, sim.positions()) > 3 * push.MOVED, "the box slides on"
+    assert push.displacement(np.array([[0.25, 0.0], [0.0, 0.0]]), np.array([[0.35, 0.0], [0.0, 0.001]])) == pytest.approx(0.001), "out of view: not counted"
 
 
 @pytest.mark.parametrize("count", [3, push.MAX_OBJECTS])
@@ -192,7 +259,7 @@ def test_a_run_on_the_push_world_logs_the_contact_error_and_colour_strips(workdi
     client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")
     [run] = client.search_runs([experiment.experiment_id for experiment in client.search_experiments()])
     metrics = run.data.metrics
-    for key in ("test/mse", "test/mse_contact", "baseline/copylast_mse", "cf/mse", "cf/sensitivity", "rollout/mse"):
+    for key in ("test/mse", "test/mse_contact", "test/mse_moved", "baseline/copylast_mse_moved", "baseline/copylast_mse", "cf/mse", "cf/sensitivity", "rollout/mse"):
         assert key in metrics, key
     assert metrics["test/mse_contact"] != metrics["test/mse"]
     channels = run.data.params.get("model.stack_sizes", run.data.params.get("model.channels"))

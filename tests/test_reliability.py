@@ -100,7 +100,7 @@ def test_two_sweeps_at_once_into_one_new_database(workdir):
     assert sorted(run.data.tags["model"] for run in jobs) == ["copylast", "prednet"]
     assert all(run.info.status == "FINISHED" for run in everything)
     for parent in parents:  # a run trained by one sweep and reused by the other counts in both reports
-        table = pd.read_csv(workdir / "reports" / parent.data.tags["sweep_id"] / "results.csv").set_index("configuration")
+        table = pd.read_csv(workdir / "reports" / parent.data.tags["sweep_id"] / "summary.csv").set_index("configuration")
         assert table.loc["copylast", "n"] == 1 and table.loc["prednet", "n"] == 1
 
 

@@ -1,112 +1,201 @@
-"""bench.report on an MLflow store prepared by hand: rows, numbers, order, failures, files."""
+"""bench.report on an MLflow store prepared by hand: rows, numbers, contrasts, convergence, files."""
 
 from __future__ import annotations
 
+import json
 import math
 import time
 
+import numpy as np
 import pandas as pd
 import pytest
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
+from scipy import stats as scipy_stats
 
-from bench import report
+from bench import report, selection, stats
 
-T_975_2DOF = 4.302652729911275  # scipy.stats.t.ppf(0.975, 2): three seeds
 CLEAN = {"git_sha": "abc123"}  # one commit, no uncommitted changes
+PLATEAU = {"stopping_reason": "plateau", "converged": "true", "evaluated_checkpoint": "best.ckpt (step 8, val/loss 0.1)"}
+VALIDATIONS = [0.5, 0.3, 0.2, 0.19, 0.1895, 0.189, 0.1885, 0.188]  # flat from the 4th on: a plateau at patience 3
 
 
-def add_run(client, experiment_id, params: dict, tags: dict, test_mse: float | None, status: str = "FINISHED") -> str:
+def add_run(client, experiment_id, params: dict, tags: dict, test_mse: float | None, status: str = "FINISHED", val_loss=VALIDATIONS, copylast=2 / 96) -> str:
     """A run as the harness leaves it: flattened params, tags, scalars and per-step curves."""
     run_id = client.create_run(experiment_id, run_name=f"{tags['model']}-minimal-s{params['seed']}", tags=tags).info.run_id
     params = {"data.seed": params["seed"], "tracking.uri": "sqlite:///x.db", "threads": None, "trainer.max_epochs": 1, **params}
     metrics = []
     if test_mse is not None:
         now = int(time.time() * 1000)
-        scalars = {"test/mse": test_mse, "baseline/copylast_mse": 2 / 96, "test/psnr": 20.0, "params": 1000.0, "train_time_s": 1.5}
+        scalars = {"test/mse": test_mse, "baseline/copylast_mse": copylast, "test/psnr": 20.0, "params": 1000.0, "train_time_s": 1.5, "rollout/mse_closed": 2 * test_mse}
         metrics = [Metric(key, value, now, 0) for key, value in scalars.items()]
         metrics += [Metric("test/mse_t", test_mse * (1 + step / 10), now, step) for step in range(1, 10)]
-        metrics += [Metric("baseline/copylast_mse_t", 2 / 96, now, step) for step in range(1, 10)]
+        metrics += [Metric("baseline/copylast_mse_t", copylast, now, step) for step in range(1, 10)]
         metrics += [Metric("rollout/mse_h", test_mse * step, now, step) for step in range(1, 9)]
+        metrics += [Metric("val/loss", loss, now, 10 * (i + 1)) for i, loss in enumerate(val_loss)]
+        metrics += [Metric("val/mse", loss / 2, now, 10 * (i + 1)) for i, loss in enumerate(val_loss)]
     client.log_batch(run_id, metrics=metrics, params=[Param(key, str(value)) for key, value in params.items()])
     client.set_terminated(run_id, status)
     return run_id
 
 
+GU_MSE = {"1": [0.010, 0.011, 0.012, 0.013, 0.014], "2": [0.004, 0.005, 0.006, 0.0045, 0.0055], "10": [0.0041, 0.0052, 0.0059, 0.0046]}
+COPY_LAST = [0.02, 0.022, 0.018, 0.021, 0.019]  # per seed: the runs of one seed share it
+DECLARED = ["num_gu=1 / num_gu=2", "num_gu=10 / num_gu=2", "* / copy-last"]
+
+
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    """Experiment `bench`: a sweep of num_gu 1, 2, 10 over seeds 0-2 (one num_gu=10 job failed)
-    under a parent run. Experiment `comparison`: prednet and afa, two seeds each, no sweep."""
+    """Experiment `bench`: a sweep of num_gu 1, 2, 10 over seeds 0-4 (the num_gu=10 job of seed 4
+    failed) under a parent run that declares contrasts; num_gu=1's seed 0 ended on its budget;
+    one re-evaluation run. Experiment `comparison`: prednet and afa, two seeds each, no sweep, no
+    stopping tags (judged from val/loss)."""
     tmp_path = tmp_path_factory.mktemp("store")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = MlflowClient(tracking_uri=uri)
     experiment_id = client.create_experiment("bench")
-    parent = client.create_run(experiment_id, run_name="s1", tags={"sweep_id": "s1", "sweep_parent": "true", "preset": "gu_ablation", "command": "python -m bench -m x"})
-    values = {"1": [0.010, 0.011, 0.012], "2": [0.004, 0.005, 0.006], "10": [0.009, 0.010]}
-    for num_gu, mses in values.items():  # written out of order on purpose
+    parent = client.create_run(experiment_id, run_name="s1", tags={
+        "sweep_id": "s1", "sweep_parent": "true", "preset": "gu_ablation", "command": "python -m bench -m x", selection.CONTRASTS_TAG: json.dumps(DECLARED),
+    }).info.run_id  # fmt: skip
+    ids = {}
+    for num_gu, mses in GU_MSE.items():  # written out of order on purpose
         for seed, mse in enumerate(mses):
-            tags = {"model": "afa", "data": "minimal", "seed": str(seed), "sweep_id": "s1", "mlflow.parentRunId": parent.info.run_id, **CLEAN}
-            tags["config_hash"] = f"h{num_gu}s{seed}"
-            add_run(client, experiment_id, {"seed": seed, "model.num_gu": num_gu}, tags, mse)
+            tags = {"model": "afa", "data": "minimal", "seed": str(seed), "sweep_id": "s1", "mlflow.parentRunId": parent, "config_hash": f"h{num_gu}s{seed}", **CLEAN, **PLATEAU}
+            if (num_gu, seed) == ("1", 0):
+                tags |= {"stopping_reason": "budget", "converged": "false"}
+            ids[num_gu, seed] = add_run(client, experiment_id, {"seed": seed, "model.num_gu": num_gu}, tags, mse, copylast=COPY_LAST[seed])
     # another sweep's run, reused by sweep "s11": an id that contains "s1" must not pull it into s1
-    other = {"model": "afa", "data": "minimal", "seed": "0", "sweep_id": "s11-source", report.REUSED_IN_TAG: "s11", **CLEAN}
+    other = {"model": "afa", "data": "minimal", "seed": "0", "sweep_id": "s11-source", selection.REUSED_IN_TAG: "s11", **CLEAN, **PLATEAU}
     add_run(client, experiment_id, {"seed": 0, "model.num_gu": "2"}, other, 0.5)
-    failed = {"model": "afa", "data": "minimal", "seed": "2", "sweep_id": "s1", "mlflow.parentRunId": parent.info.run_id, **CLEAN}
-    failed_id = add_run(client, experiment_id, {"seed": 2, "model.num_gu": "10"}, failed, None, status="FAILED")
+    failed = {"model": "afa", "data": "minimal", "seed": "4", "sweep_id": "s1", "mlflow.parentRunId": parent, **CLEAN}
+    failed_id = add_run(client, experiment_id, {"seed": 4, "model.num_gu": "10"}, failed, None, status="FAILED")
     client.set_tag(failed_id, "error", "RuntimeError: out of memory")
+    evaluation = {"model": "afa", "data": "minimal", "seed": "7", "evaluates_run": ids["2", 0], **CLEAN}  # bench.evaluate, another draw
+    add_run(client, experiment_id, {"seed": 0, "model.num_gu": "2", "data.seed": 7}, evaluation, 0.9)
 
     comparison = client.create_experiment("comparison")
     for model, extra in (("prednet", {}), ("afa", {"model.num_gu": 2})):
         for seed in (0, 1):
             code = {"git_sha": "abc123-dirty" if model == "afa" else "abc123"}  # one run set from uncommitted code
-            add_run(client, comparison, {"seed": seed, "model._target_": model, **extra}, {"model": model, "data": "minimal", "seed": str(seed), **code}, 0.01)
+            still_improving = [0.5, 0.4, 0.3, 0.2, 0.1] if (model, seed) == ("afa", 1) else VALIDATIONS
+            tags = {"model": model, "data": "minimal", "seed": str(seed), "evaluated_checkpoint": "best.ckpt (step 8, val/loss 0.1)", **code}
+            add_run(client, comparison, {"seed": seed, "model._target_": model, "train.patience": 3, "train.min_delta": 0.01, **extra}, tags, 0.01, val_loss=still_improving)
     single = client.create_experiment("single-seed")  # one seed: every setting that is 0 equals the seed
-    add_run(client, single, {"seed": 0, "train.extrap_from_epoch": 0, "model.num_gu": 2}, {"model": "afa", "data": "minimal", "seed": "0", **CLEAN}, 0.01)
-    return uri, client, parent.info.run_id, tmp_path
+    add_run(client, single, {"seed": 0, "train.extrap_from_epoch": 0, "model.num_gu": 2}, {"model": "afa", "data": "minimal", "seed": "0", **CLEAN, **PLATEAU}, 0.01)
+    return uri, client, parent, tmp_path
 
 
 def test_report_rows_numbers_and_files(store):
     uri, client, parent_id, tmp_path = store
     folder = report.write_report(uri, "s1", tmp_path / "reports")
-    table = pd.read_csv(folder / "results.csv")
-    assert list(table.configuration) == ["num_gu=1", "num_gu=2", "num_gu=10", "copy-last (reference)"]  # 2 before 10
-    assert list(table.n) == [3, 3, 2, 3]  # copy-last: one value per seed
-    assert list(table.failed) == [0, 0, 1, 0]
-    row = table.set_index("configuration").loc["num_gu=2"]
-    assert row["test/mse_mean"] == pytest.approx(0.005)
-    assert row["test/mse_ci95"] == pytest.approx(T_975_2DOF * 0.001 / math.sqrt(3))
-    assert row["params_mean"] == 1000 and math.isnan(row["test/ssim_mean"])  # never logged: empty, not zero
-    assert row["git_sha"] == "abc123" and row["config_hash"] == "h2s0 h2s1 h2s2" and len(row["run_id"].split()) == 3
-    assert table.set_index("configuration").loc["copy-last (reference)", "test/mse_mean"] == pytest.approx(2 / 96)
+    summary = pd.read_csv(folder / "summary.csv")
+    assert list(summary.configuration) == ["num_gu=1", "num_gu=2", "num_gu=10", "copy-last (reference)"]  # 2 before 10
+    assert list(summary.n) == [5, 5, 4, 5]  # copy-last: one value per seed
+    assert list(summary.failed[:3]) == [0, 0, 1] and list(summary.at_budget[:3]) == [1, 0, 0]
+    row = summary.set_index("configuration").loc["num_gu=2"]
+    logs = np.log(GU_MSE["2"])
+    half = scipy_stats.t.ppf(0.975, 4) * logs.std(ddof=1) / math.sqrt(5)
+    assert row["test/mse_centre"] == pytest.approx(scipy_stats.gmean(GU_MSE["2"]))
+    assert (row["test/mse_low"], row["test/mse_high"]) == pytest.approx((math.exp(logs.mean() - half), math.exp(logs.mean() + half)))
+    assert row["params_centre"] == 1000 and math.isnan(row["test/ssim_centre"])  # never logged: empty, not zero
+
+    runs = pd.read_csv(folder / "results.csv")  # one row per run, to re-analyse without the database
+    assert len(runs) == 15 and {"seed", "run_id", "git_sha", "config_hash", "stopping_reason", "test/mse", "baseline/copylast_mse"} <= set(runs.columns)
+    assert "test/mse_t" not in runs.columns  # curves are not scalars
+    mine = runs[runs.configuration == "num_gu=2"].sort_values("seed")
+    assert list(mine.config_hash) == [f"h2s{seed}" for seed in range(5)] and list(mine["test/mse"]) == GU_MSE["2"]
 
     markdown = (folder / "report.md").read_text()
-    assert "Code: one clean commit, `abc123`, for all 9 runs" in markdown
-    assert "`model.num_gu`: 1, 2, 10" in markdown and "`seed`: 0, 1, 2" in markdown
-    assert "Lowest test/mse: **num_gu=2**" in markdown
-    assert "`num_gu=1` vs `num_gu=2`: +0.006 (+120%); **larger than the seed spread**" in markdown
+    assert "Code: one clean commit, `abc123`, for all 15 runs" in markdown
+    assert "`model.num_gu`: 1, 2, 10" in markdown and "`seed`: 0, 1, 2, 3, 4" in markdown
+    assert "Convergence: of 14 trained runs, 13 stopped on a plateau of val/loss, 1 hit their budget still improving" in markdown
+    assert "5 (1 at budget)" in markdown
     assert "RuntimeError: out of memory" in markdown and "![per-step error curves](curves.png)" in markdown
     page = (folder / "report.html").read_text()
-    assert page.count('src="data:image/png;base64,') == 2 and "curves.png" not in page  # self-contained
-    assert {"curves.png", "headline.png"} <= {path.name for path in folder.iterdir()}
+    assert page.count('src="data:image/png;base64,') == 3 and "curves.png" not in page  # self-contained
+    assert {"curves.png", "headline.png", "learning.png"} <= {path.name for path in folder.iterdir()}
     logged = {artifact.path for artifact in client.list_artifacts(parent_id, "report")}
-    assert {"report/report.md", "report/report.html", "report/results.csv"} <= logged
+    assert {"report/report.md", "report/report.html", "report/results.csv", "report/summary.csv", "report/contrasts.csv"} <= logged
+
+
+def test_declared_contrasts_paired_and_holm_adjusted(store):
+    """The parent run's declared contrasts, each scored seed by seed (num_gu=10 lacks seed 4:
+    four pairs), Holm-adjusted over the family of one metric, and the sentences follow the table."""
+    uri, _, _, tmp_path = store
+    folder = report.write_report(uri, "s1", tmp_path / "reports")
+    table = pd.read_csv(folder / "contrasts.csv")
+    mse = table[table.metric == "test/mse"].set_index(["A", "B"])
+    assert list(mse.index) == [("num_gu=1", "num_gu=2"), ("num_gu=10", "num_gu=2"), ("num_gu=1", "copy-last"), ("num_gu=2", "copy-last"), ("num_gu=10", "copy-last")]
+    one = mse.loc[("num_gu=1", "num_gu=2")]
+    logs = np.log(np.array(GU_MSE["1"]) / np.array(GU_MSE["2"]))
+    assert one.n == 5 and one.a_lower == 0
+    assert one.ratio == pytest.approx(math.exp(logs.mean())) and one.p == pytest.approx(scipy_stats.ttest_1samp(logs, 0).pvalue)
+    assert one.p_exact == pytest.approx(0.0625)
+    assert mse.loc[("num_gu=10", "num_gu=2")].n == 4
+    against = mse.loc[("num_gu=2", "copy-last")]  # each seed's own copy-last
+    assert against.ratio == pytest.approx(math.exp(np.mean(np.log(np.array(GU_MSE["2"]) / COPY_LAST))))
+    np.testing.assert_allclose(mse.holm, stats.holm(mse.p))
+    assert set(table.metric) == {"test/mse", "rollout/mse_closed"}  # cf/mse was never logged
+    markdown = (folder / "report.md").read_text()
+    assert "The contrasts declared by the preset (`report.contrasts`)" in markdown
+    assert f"`num_gu=1` / `num_gu=2`: test/mse ratio {one.ratio:.3g}" in markdown and "**num_gu=1 higher**" in markdown
+    ten = mse.loc[("num_gu=10", "num_gu=2")]
+    assert ten.holm > 0.05 and f"Holm p = {ten.holm:.2g}, lower on {ten.a_lower} of 4 seeds: no difference shown" in markdown
+    assert "Welch" not in markdown and "seed spread" not in markdown
+
+
+def test_contrasts_given_on_the_command_line_and_unmatched(store, capsys):
+    uri, _, _, tmp_path = store
+    assert report.main(["s1", "--tracking-uri", uri, "--out", str(tmp_path / "cli"), "--contrast", "num_gu=10 / num_gu=1", "--contrast", "num_gu=3 / num_gu=2"]) == 0
+    table = pd.read_csv(tmp_path / "cli" / "s1" / "contrasts.csv")
+    assert set(zip(table.A, table.B)) == {("num_gu=10", "num_gu=1")}
+    markdown = (tmp_path / "cli" / "s1" / "report.md").read_text()
+    assert "`num_gu=3 / num_gu=2` matched no configuration" in markdown and "--contrast 'num_gu=10 / num_gu=1'" in markdown
+
+
+def test_reevaluations_are_not_seeds(store):
+    """An experiment-level report leaves out bench.evaluate's runs (they re-score a trained model,
+    here on another draw of the data) and says so; the sweep's reused run of sweep s11 stays out."""
+    uri, _, _, tmp_path = store
+    summary = pd.read_csv(report.write_report(uri, "bench", tmp_path / "reports") / "summary.csv").set_index("configuration")
+    assert summary.loc["num_gu=2", "n"] == 6  # five seeds of s1 and the other sweep's run; not the re-evaluation
+    markdown = (tmp_path / "reports" / "bench" / "report.md").read_text()
+    assert "Left out: 1 re-evaluations of trained models (`bench.evaluate`, tag `evaluates_run`)" in markdown
 
 
 def test_report_by_preset_or_experiment_and_unknown_target(store, capsys):
     uri, _, _, tmp_path = store
-    by_preset = pd.read_csv(report.write_report(uri, "gu_ablation", tmp_path / "reports") / "results.csv")
-    by_experiment = pd.read_csv(report.write_report(uri, "bench", tmp_path / "reports") / "results.csv")
+    by_preset = pd.read_csv(report.write_report(uri, "gu_ablation", tmp_path / "reports") / "summary.csv")
+    by_experiment = pd.read_csv(report.write_report(uri, "bench", tmp_path / "reports") / "summary.csv")
     assert list(by_preset.configuration) == list(by_experiment.configuration) == ["num_gu=1", "num_gu=2", "num_gu=10", "copy-last (reference)"]
     assert report.main(["nothing-here", "--tracking-uri", uri, "--out", str(tmp_path)]) == 2
     assert capsys.readouterr().err.startswith("error: 'nothing-here' is no sweep id")
 
 
 def test_settings_that_follow_the_model_are_not_swept(store):
-    """A model comparison: num_gu exists only for afa, so `model` alone names the configurations."""
+    """A model comparison: num_gu exists only for afa, so `model` alone names the configurations;
+    without declared contrasts, every configuration against copy-last, then every pair."""
     uri, _, _, tmp_path = store
-    table = pd.read_csv(report.write_report(uri, "comparison", tmp_path / "reports") / "results.csv")
-    assert list(table.configuration) == ["afa", "prednet", "copy-last (reference)"]
-    assert "model.num_gu" not in table.columns
+    folder = report.write_report(uri, "comparison", tmp_path / "reports")
+    summary = pd.read_csv(folder / "summary.csv")
+    assert list(summary.configuration) == ["afa", "prednet", "copy-last (reference)"]
+    assert "model.num_gu" not in summary.columns
+    table = pd.read_csv(folder / "contrasts.csv")
+    assert list(zip(table.A, table.B))[:3] == [("afa", "copy-last"), ("prednet", "copy-last"), ("afa", "prednet")]
+
+
+def test_convergence_judged_from_val_loss_and_required(store, capsys):
+    """Runs without stopping tags are judged by the early-stopping rule on their val/loss, with
+    their own train.patience; --require-converged refuses a report with a run still improving."""
+    uri, _, _, tmp_path = store
+    markdown = (report.write_report(uri, "comparison", tmp_path / "reports") / "report.md").read_text()
+    assert "Convergence: of 4 trained runs, 3 stopped on a plateau of val/loss, 1 hit their budget still improving (4 judged" in markdown
+    runs = pd.read_csv(tmp_path / "reports" / "comparison" / "results.csv")
+    assert sorted(runs.stopping_reason) == ["budget (judged)"] + ["plateau (judged)"] * 3
+    assert report.main(["comparison", "--tracking-uri", uri, "--out", str(tmp_path / "strict"), "--require-converged"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("error: comparison: not a reference report: 1 trained runs ended still improving (afa-minimal-s1 (budget (judged)))") and "\n" not in error
+    assert report.main(["single-seed", "--tracking-uri", uri, "--out", str(tmp_path / "strict"), "--require-converged"]) == 0
 
 
 def test_a_reference_report_needs_one_clean_commit(store, capsys):

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import report, sweep
+from bench import selection, sweep
 from bench.app import config_dir
 from conftest import QUICK, run_cli
 
@@ -31,7 +32,7 @@ def sweep_id_of(stdout: str) -> str:
 
 
 def results(workdir, sweep_id: str) -> pd.DataFrame:
-    return pd.read_csv(workdir / "reports" / sweep_id / "results.csv").set_index("configuration")
+    return pd.read_csv(workdir / "reports" / sweep_id / "summary.csv").set_index("configuration")
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +54,9 @@ def test_parallel_sweep_from_a_preset(parallel_sweep):
     assert sorted(run.data.params["model.num_gu"] for run in children.values()) == ["1", "2"]
     assert all(run.info.status == "FINISHED" for run in children.values())
     assert list(results(workdir, sweep_id).index) == ["num_gu=1", "num_gu=2", "copy-last (reference)"]
+    assert json.loads(parent.data.tags["contrasts"])[0] == "num_gu=1 / num_gu=2"  # the preset's, recorded for bench.report
+    contrasts = pd.read_csv(workdir / "reports" / sweep_id / "contrasts.csv")
+    assert ("num_gu=1", "num_gu=2") in set(zip(contrasts.A, contrasts.B))  # num_gu=4 and 8 were not swept here
     client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
     assert "report/report.html" in {artifact.path for artifact in client.list_artifacts(parent.info.run_id, "report")}
 
@@ -74,7 +78,7 @@ def test_a_failing_job_does_not_stop_the_sweep(parallel_sweep):
     assert failed.data.params["model.num_gu"] == "0"  # its config is there to see what failed
     _, first_children = sweep_runs(workdir, first_sweep)
     (reused,) = [run for run in first_children.values() if run.data.params["model.num_gu"] == "1"]
-    assert reused.data.tags[report.REUSED_IN_TAG] == sweep_id  # still the first sweep's, and this one's too
+    assert reused.data.tags[selection.REUSED_IN_TAG] == sweep_id  # still the first sweep's, and this one's too
     table = results(workdir, sweep_id)
     assert list(table.index) == ["num_gu=0", "num_gu=1", "copy-last (reference)"]
     assert table.loc["num_gu=0", "failed"] == 1 and table.loc["num_gu=1", "n"] == 1
@@ -86,11 +90,12 @@ def test_presets_compose(make_cfg, name):
     cfg = make_cfg([f"experiment={name}"])
     sweeps = cfg.hydra.sweeper.params or {}
     expected = {
-        "gu_ablation": {"model.num_gu": "1,2,4,8", "seed": "0,1,2"},
-        "gu_ablation_matched": {"model.num_gu": "1,2,4,8", "seed": "0,1,2"},
-        "model_comparison": {"model": "prednet,afa,concat,convlstm,convlstm_concat,copylast", "seed": "0,1,2"},
+        "gu_ablation": {"model.num_gu": "1,2,4,8", "seed": "0,1,2,3,4"},
+        "gu_ablation_matched": {"model.num_gu": "1,2,4,8", "seed": "0,1,2,3,4"},
+        "model_comparison": {"model": "prednet,afa,concat,convlstm,convlstm_concat,copylast", "seed": "0,1,2,3,4"},
     }
     assert dict(sweeps) == expected.get(name, {})
+    assert "* / copy-last" in cfg.report.contrasts  # every preset declares its contrasts
     if name.startswith("paper_"):
         assert cfg.model.mlp_hidden == 4 and cfg.optim.lr == 0.001 and (cfg.data.height, cfg.data.width) == (8, 12)
         assert len(cfg.model.stack_sizes) == {"paper_minimal": 2, "paper_linetracer": 3}[name]
@@ -141,3 +146,31 @@ def test_gu_ablation_matched_varies_units_not_parameters(make_cfg):
     for units in (1, 4, 8):
         assert abs(count(["experiment=gu_ablation_matched", f"model.num_gu={units}"]) / reference - 1) < 0.10, units
     assert count(["experiment=gu_ablation", "model.num_gu=8"]) > 3 * reference
+
+
+@pytest.mark.parametrize(
+    "overrides, count",
+    [
+        (["experiment=gu_ablation", "model.num_gu=1,2", "seed=0,1,2"], 6),
+        (["experiment=model_comparison", "data=linetracer", "data.workers=1", "seed=0,1"], 12),
+        (["model=copylast,prednet", "seed=0", "trainer.precision=32-true,bf16-mixed", "trainer.max_steps=5", "+model.nonexistent=1"], 4),
+    ],
+)
+def test_the_sweeps_jobs_are_known_at_its_start(overrides, count):
+    """What the sweep's first line counts: each job's config as the job will see it, from Hydra's
+    own split of a multirun into jobs; the shared composition per choice of config groups (0.2 s
+    each) gives the configs that composing every job does, and so the same config_hash."""
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.types import RunMode
+    from omegaconf import OmegaConf
+
+    from bench.tracking import config_hash
+
+    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+        config = GlobalHydra.instance().config_loader().load_configuration(config_name="config", overrides=overrides, run_mode=RunMode.MULTIRUN)
+        fast, each = sweep.job_configs(config), sweep.job_configs(config, compose_each=True)
+    assert len(fast) == len(each) == count
+    assert [OmegaConf.to_container(cfg, resolve=True) for cfg in fast] == [OmegaConf.to_container(cfg, resolve=True) for cfg in each]
+    assert [config_hash(cfg) for cfg in fast] == [config_hash(cfg) for cfg in each]
+    assert len({config_hash(cfg) for cfg in fast}) == count

@@ -55,3 +55,42 @@ def test_trainer_arguments_at_lightnings_default_stay_out_of_the_hash(make_cfg):
 def test_ui_command_is_absolute(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert ui_command("sqlite:///mlflow.db") == f"mlflow ui --backend-store-uri sqlite:///{tmp_path / 'mlflow.db'}"
+
+
+def hashed(make_cfg, overrides):
+    """config_hash of the composed config, as a job computes it (hydra.main hands it without `hydra`)."""
+    cfg = make_cfg(overrides)
+    with open_dict(cfg):
+        del cfg["hydra"]
+    return config_hash(cfg)
+
+
+def test_reuse_and_data_workers_stay_out_of_the_hash(make_cfg):
+    """reuse says which old run may stand in, and report how to report it, not what is trained;
+    data.workers is the number of generator processes, whose data are the same bytes for any number
+    (a dotted UNHASHED_KEYS path)."""
+    assert hashed(make_cfg, ["reuse=any_code"]) == hashed(make_cfg, [])
+    # a preset's report settings (report.contrasts) say how to report, not what is trained: its job
+    # is the same configuration as the same job on the command line, and a sweep of either reuses it
+    assert hashed(make_cfg, ["experiment=gu_ablation", "model.num_gu=2", "seed=0"]) == hashed(make_cfg, ["model=afa", "model.num_gu=2", "seed=0"])
+    for world in ("linetracer", "push"):
+        assert hashed(make_cfg, [f"data={world}", "data.workers=1"]) == hashed(make_cfg, [f"data={world}", "data.workers=2"])
+        assert hashed(make_cfg, [f"data={world}", "data.stride=4"]) != hashed(make_cfg, [f"data={world}"])  # its other keys still count
+
+
+def test_data_workers_change_neither_the_data_nor_the_cache_entry(make_cfg, tmp_path):
+    """A small line-tracer world built from the composed config with 1 and with 2 workers: the same
+    bytes (data_hash), the same cache entry name (its key holds no workers), the same config_hash."""
+    from hydra.utils import instantiate
+
+    tiny = ["data=linetracer", "data.episodes={train:2,val:1,test:1}", "data.episode_length=20", "data.batch_size=2", "data.supersample=2"]
+    modules, names = [], []
+    for workers in (1, 2):
+        cfg = make_cfg([*tiny, f"data.workers={workers}", f"data.cache_dir={tmp_path / str(workers)}"])
+        module = instantiate(cfg.data)
+        module.setup()
+        modules.append(module)
+        names.append(sorted(path.name for path in (tmp_path / str(workers)).glob("*.pt")))
+    assert modules[0].workers == 1 and modules[1].workers == 2
+    assert modules[0].data_hash == modules[1].data_hash and names[0] == names[1] and len(names[0]) == 3
+    assert hashed(make_cfg, [*tiny, "data.workers=1"]) == hashed(make_cfg, [*tiny, "data.workers=2"])

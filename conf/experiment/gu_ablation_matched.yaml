@@ -13,9 +13,19 @@ unit_channels: {'1': 24, '2': 16, '4': 10, '8': 6}   # R channels per unit, by n
 model:
   r_stack_sizes: ["${oc.select:'unit_channels.${model.num_gu}'}", "${oc.select:'unit_channels.${model.num_gu}'}"]
 
+report:
+  contrasts:   # every unit count against the paper's two (bench.report), and against copy-last
+    - num_gu=1 / num_gu=2
+    - num_gu=4 / num_gu=2
+    - num_gu=8 / num_gu=2
+    - "* / copy-last"
+
+trainer:
+  max_epochs: 200   # a ceiling: early stopping ends each run on its plateau (afa, minimal world, seed 0: epoch 53)
+
 hydra:
   mode: MULTIRUN
   sweeper:
     params:
       model.num_gu: 1,2,4,8
-      seed: 0,1,2
+      seed: 0,1,2,3,4

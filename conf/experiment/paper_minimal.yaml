@@ -29,6 +29,9 @@ model:
   mlp_hidden: 4
   error_power: 1
 
+report:
+  contrasts: ["* / copy-last"]
+
 optim:
   lr: 0.001
 

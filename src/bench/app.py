@@ -17,18 +17,21 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.pytorch.callbacks import ModelCheckpoint
-from mlflow.entities import Param
+from mlflow.entities import Param, RunTag
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench import figures, lineage, sweep, trainer_args  # noqa: F401 (trainer_args registers the trainer/lightning config)
-from bench.callbacks import EpochLines, TrainThroughput, ValidateAtMaxSteps
+from bench import figures, lineage, sweep, tracking, trainer_args  # noqa: F401 (trainer_args registers the trainer/lightning config)
+from bench.callbacks import EpochLines, PlateauStopping, TrainThroughput, ValidateAtMaxSteps, stopping_reason
+from bench.components import build
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
+from bench.provenance import REUSE_MODES, code_changed, code_of, same_code, source_tags
 from bench.task import PredictionTask
 from bench.tracking import (
-    RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, log_config, log_results, resolved_config, source_tags, where_to_view,
+    RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, log_config, log_results, resolved_config, where_to_view,
 )  # fmt: skip
+from data import SettingError as DataSettingError
 from models.prednet import CLOSED_LOOP_MODES
 
 log = logging.getLogger("bench")
@@ -41,26 +44,20 @@ def config_dir() -> str:
     return str(checkout if (checkout / "config.yaml").is_file() else here / "conf")
 
 
-def build(group: str, node: DictConfig, **kwargs):
-    """instantiate(node), with a component's ValueError turned into a one-line ConfigError."""
-    try:
-        return instantiate(node, **kwargs)
-    except Exception as error:
-        cause = error.__cause__ or error
-        if isinstance(cause, (ValueError, TypeError)):
-            raise ConfigError.from_component(group, cause) from error
-        raise
-
-
 def check_run_keys(cfg: DictConfig) -> None:
     """The top-level keys of conf/config.yaml, before any of them is used."""
-    seed, threads, force = cfg.seed, cfg.threads, cfg.force
+    seed, threads, force, reuse = cfg.seed, cfg.threads, cfg.force, cfg.reuse
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
         raise ConfigError(f"seed={seed!r} is invalid: use a whole number from 0 to {2**32 - 1}, e.g. seed=0")
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
         raise ConfigError(f"threads={threads!r} is invalid: use a whole number of torch threads (1 or more), or threads=null for torch's default")
     if not isinstance(force, bool):
         raise ConfigError(f"force={force!r} is invalid: use force=true to rerun a FINISHED configuration, or force=false")
+    if reuse not in REUSE_MODES:
+        raise ConfigError(
+            f"reuse={reuse!r} is unknown: use reuse=same_code (skip to or resume only a run of this code_version) "
+            "or reuse=any_code (any earlier run of the configuration, whatever its code)"
+        )
 
 
 def check_settings(cfg: DictConfig, datamodule, model) -> None:
@@ -81,6 +78,11 @@ def check_settings(cfg: DictConfig, datamodule, model) -> None:
         )
     if not isinstance(from_epoch, int) or from_epoch < 0:
         raise ConfigError(f"train.extrap_from_epoch={from_epoch} is invalid: use 0 or more one-step epochs before closed-loop training")
+    patience, min_delta = cfg.train.patience, cfg.train.min_delta
+    if patience is not None and (isinstance(patience, bool) or not isinstance(patience, int) or patience < 1):
+        raise ConfigError(f"train.patience={patience!r} is invalid: use a whole number of validations (1 or more), or null for no early stopping")
+    if isinstance(min_delta, bool) or not isinstance(min_delta, (int, float)) or not 0 <= min_delta < 1:
+        raise ConfigError(f"train.min_delta={min_delta!r} is invalid: use a relative improvement in [0, 1), e.g. 0.01 for 1%")
     if not cfg.optim.lr > 0:
         raise ConfigError(f"optim.lr={cfg.optim.lr} is invalid: use a positive learning rate such as 0.001")
     channels = getattr(model, "channels", None)  # models without inputs of their own (copy-last) have none
@@ -116,7 +118,7 @@ def prepare(cfg: DictConfig):
     """(datamodule set up, model), or ConfigError naming the key of the first bad setting.
 
     Every check comes before anything is written: the tracking URI, then each component's own
-    checks when it is constructed (src/models, src/data raise ValueError naming their key), then
+    checks when it is constructed (src/models, src/data raise their SettingError naming the key), then
     the settings that involve several (check_settings); only then the data is generated (or read
     from its cache), and MLflow is not touched at all."""
     check_uri(cfg.tracking.uri)
@@ -127,7 +129,7 @@ def prepare(cfg: DictConfig):
     check_settings(cfg, datamodule, model)
     try:
         datamodule.setup()
-    except ValueError as error:  # checks that need the generated data (line tracer: windows per split)
+    except DataSettingError as error:  # checks that need the generated data (minimal: sequences per split; cache_dir)
         raise ConfigError.from_component("data", error) from error
     return datamodule, model
 
@@ -168,17 +170,24 @@ def train(cfg: DictConfig) -> dict[str, float]:
 
 
 def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: str, tags: dict[str, str], checkpoints: Path):
+    """Skip to the configuration's newest run if it is FINISHED, resume it from last.ckpt if it is
+    not, or train a new run; with reuse=same_code (the default) only a run of this code_version is
+    skipped to or resumed, and one of other code is left as it is and retrained as a new run."""
     uri = cfg.tracking.uri
     previous = latest_run(client, experiment_id, tags["config_hash"])
+    if code_changed(previous, cfg, checkpoints / "last.ckpt", tags["code_version"]):
+        print(retraining_line(previous, tags), flush=True)
+        previous = None  # a new run, from scratch
     if previous is not None and previous.info.status == "FINISHED" and not cfg.force:
         sweep.reuse(client, previous)
         # threads stay out of config_hash (like the CPU model, they change sums in the 4th digit, not
         # the configuration), but a skip that hides another thread count says so
         before = previous.data.tags.get("torch_threads")
         threads = f"; it ran with {before} torch threads, this run would use {tags['torch_threads']}" if before and before != tags["torch_threads"] else ""
+        code = "" if same_code(previous, tags["code_version"]) else f", of other code, accepted by reuse=any_code: it ran {code_of(previous)}, this is code_version {tags['code_version']}"
         print(
             f"skipped: config_hash {tags['config_hash']} already has FINISHED run {previous.info.run_id} "
-            f"(force=true reruns it{threads}); view it: {where_to_view(uri, experiment_id, previous.info.run_id)}",
+            f"(force=true reruns it{threads}){code}; view it: {where_to_view(uri, experiment_id, previous.info.run_id)}",
             flush=True,
         )
         return previous.data.metrics
@@ -186,9 +195,13 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
     if previous is not None and previous.info.status != "FINISHED" and resume.is_file():
         run_id = previous.info.run_id  # a killed or failed run goes on where its checkpoint left it
         client.update_run(run_id, status="RUNNING")
+        if not same_code(previous, tags["code_version"]):  # reuse=any_code: a run of two codes matches neither
+            mixed = f"{previous.data.tags.get('code_version', 'none')}+{tags['code_version']}"
+            client.set_tag(run_id, "code_version", mixed)
+            log.info("resuming a run of code %s with code_version %s (reuse=any_code): its code_version is now %s", code_of(previous), tags["code_version"], mixed)
         log.info("resuming MLflow run %s from %s", run_id, resume)
     else:
-        shutil.rmtree(checkpoints, ignore_errors=True)  # a forced rerun starts from scratch
+        shutil.rmtree(checkpoints, ignore_errors=True)  # a forced rerun, or a run of other code, starts from scratch
         resume = None
         run_id = client.create_run(experiment_id, run_name=run_name(tags), tags=tags).info.run_id
         log.info("MLflow run %s (experiment %s)", run_id, cfg.tracking.experiment)
@@ -205,12 +218,22 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
     return scalars
 
 
-def latest_run(client: RetryingClient, experiment_id: str, config_hash: str):
-    """The newest run of this configuration in the experiment, or None."""
-    runs = client.search_runs(
-        [experiment_id], filter_string=f"tags.config_hash = '{config_hash}'", order_by=["attributes.start_time DESC"], max_results=1
+def retraining_line(previous, tags: dict[str, str]) -> str:
+    """What a rerun says when it trains anew because the configuration's newest run ran other code."""
+    status, run_id = previous.info.status, previous.info.run_id
+    what = "" if status == "FINISHED" else ", not resumed from its checkpoint"
+    this = f"{tags['git_sha'][:7]}{'-dirty' if tags['git_sha'].endswith('-dirty') else ''} (code_version {tags['code_version']})"
+    return (
+        f"retraining: config_hash {tags['config_hash']} has {status} run {run_id} from code {code_of(previous)}{what}, "
+        f"this code is {this}; the old run stays as it is (reuse=any_code would {'reuse' if status == 'FINISHED' else 'resume'} it)"
     )
-    return runs[0] if runs else None
+
+
+def latest_run(client: RetryingClient, experiment_id: str, config_hash: str):
+    """The newest run of this configuration in the experiment, or None: the one a rerun skips to,
+    resumes or replaces (checkpoints/<config_hash>/ holds its checkpoints); the sweep's first line
+    asks the same (bench.tracking.latest_run)."""
+    return tracking.latest_run(client, experiment_id, config_hash)
 
 
 def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClient, run_id: str, checkpoints: Path, resume: Path | None):
@@ -223,9 +246,10 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     throughput = TrainThroughput()
     # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
     checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
+    plateau = PlateauStopping(cfg.train.patience, cfg.train.min_delta) if cfg.train.patience is not None else None
     bar = cfg.trainer.enable_progress_bar
     bar = sys.stderr.isatty() if bar is None else bar
-    callbacks = [throughput, checkpoint, ValidateAtMaxSteps(), *([] if bar else [EpochLines()])]
+    callbacks = [throughput, checkpoint, ValidateAtMaxSteps(), *([plateau] if plateau else []), *([] if bar else [EpochLines()])]
     trainer = build("trainer", cfg.trainer, logger=logger, callbacks=callbacks, enable_progress_bar=bar)
 
     started = time.perf_counter()
@@ -233,11 +257,15 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     if trainable:  # copy-last has nothing to train
         trainer.fit(task, datamodule=datamodule, ckpt_path=resume)
     train_seconds = time.perf_counter() - started
+    ended = stopping_tags(checkpoint, trainer, plateau) if trainable else {}  # before test(), which reloads best.ckpt's callback states
     task.eval()
     # The checkpoint with the lowest val/loss, as a user of ModelCheckpoint expects, not the last weights.
     best = trainable and bool(checkpoint.best_model_path)  # none if no validation ran (trainer.limit_val_batches=0)
     scalars, curves = test(trainer, task, datamodule, ckpt_path="best" if best else None)
     client.set_tag(run_id, "evaluated_checkpoint", evaluated_checkpoint(checkpoint, trainer) if trainable else "none (nothing to train)")
+    if trainable:
+        client.log_batch(run_id, tags=[RunTag(key, value) for key, value in ended.items()])
+        log.info("training ended at step %s (%s); best.ckpt is step %s", ended["stopped_step"], ended["stopping_reason"], ended["best_step"])
     scalars.update({"perf/train_seq_per_s": throughput.per_second, "train_time_s": train_seconds})
     log_results(client, run_id, scalars, curves)
     log_artifacts(client, run_id, task.model, datamodule, curves)
@@ -254,12 +282,27 @@ def test(trainer: L.Trainer, task: PredictionTask, datamodule, ckpt_path: str | 
     return scalars, curves
 
 
+def best_step(checkpoint: ModelCheckpoint, trainer: L.Trainer) -> int:
+    """The training step of best.ckpt (the last step where no validation ran)."""
+    if not checkpoint.best_model_path:
+        return trainer.global_step
+    return torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=False)["global_step"]
+
+
 def evaluated_checkpoint(checkpoint: ModelCheckpoint, trainer: L.Trainer) -> str:
     """Which weights the test split saw, in words: 'best.ckpt (step 448, val/loss 0.0012)'."""
     if not checkpoint.best_model_path:
         return f"final weights (step {trainer.global_step}; no validation ran, so no best.ckpt)"
-    step = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=False)["global_step"]
-    return f"{Path(checkpoint.best_model_path).name} (step {step}, {checkpoint.monitor} {float(checkpoint.best_model_score):.6g})"
+    return f"{Path(checkpoint.best_model_path).name} (step {best_step(checkpoint, trainer)}, {checkpoint.monitor} {float(checkpoint.best_model_score):.6g})"
+
+
+def stopping_tags(checkpoint: ModelCheckpoint, trainer: L.Trainer, plateau: PlateauStopping | None) -> dict[str, str]:
+    """How training ended (SPEC): best_step, stopped_step, stopping_reason and converged."""
+    reason = stopping_reason(trainer, plateau)
+    return {
+        "best_step": str(best_step(checkpoint, trainer)), "stopped_step": str(trainer.global_step),
+        "stopping_reason": reason, "converged": str(reason == "plateau").lower(),
+    }  # fmt: skip
 
 
 def log_deviations(client: RetryingClient, run_id: str, model, datamodule) -> None:

@@ -25,11 +25,13 @@ from mlflow.exceptions import MlflowException
 from omegaconf import OmegaConf
 
 from bench import lineage
-from bench.app import build, check_settings, log_artifacts, print_results, test
+from bench.app import check_settings, log_artifacts, print_results, test
+from bench.components import build
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
+from bench.provenance import source_tags
 from bench.task import PredictionTask
-from bench.tracking import RetryingClient, check_uri, log_config, log_results, redact, source_tags, where_to_view
+from bench.tracking import RetryingClient, check_uri, log_config, log_results, redact, where_to_view
 
 OVERRIDABLE = ("data.", "eval.")
 

@@ -15,7 +15,9 @@ follows it, so parallel jobs do not oversubscribe the CPU (1 thread each with n_
 from __future__ import annotations
 
 import contextlib
+import copy
 import functools
+import json
 import logging
 import os
 import secrets
@@ -24,17 +26,24 @@ import sys
 import time
 from pathlib import Path
 
+from hydra._internal.config_loader_impl import ConfigLoaderImpl
+from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from mlflow.entities import RunTag
 import pandas as pd
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf, open_dict
 
-from bench import report
+from bench import report, selection
 from bench.errors import ConfigError
+from bench.provenance import code_changed, code_version, source_tags
 from bench.trainer_args import lightning_defaults
-from bench.tracking import RetryingClient, check_uri, ensure_experiment, redact, source_tags, ui_url, where_to_view
+from bench.tracking import (
+    RetryingClient, check_uri, config_hash, ensure_experiment, latest_run, redact, ui_url, where_to_view,
+)  # fmt: skip
 
 log = logging.getLogger("bench")
 
@@ -82,14 +91,14 @@ def reuse(client, run) -> None:
     """Count FINISHED `run`, which this job skipped as done, in this sweep too: it stays in the
     sweep that trained it, and this sweep's id joins its REUSED_IN_TAG (both reports count it)."""
     if job_tags():
-        sweeps = [*run.data.tags.get(report.REUSED_IN_TAG, "").split(","), os.environ[SWEEP_ID]]
-        client.set_tag(run.info.run_id, report.REUSED_IN_TAG, ",".join(filter(None, sweeps)))
+        sweeps = [*run.data.tags.get(selection.REUSED_IN_TAG, "").split(","), os.environ[SWEEP_ID]]
+        client.set_tag(run.info.run_id, selection.REUSED_IN_TAG, ",".join(filter(None, sweeps)))
 
 
 def reused_here(run) -> bool:
     """Whether this job's sweep reused `run` (see `reuse`)."""
     sweep_id = os.environ.get(SWEEP_ID)
-    return bool(sweep_id) and sweep_id in run.data.tags.get(report.REUSED_IN_TAG, "").split(",")
+    return bool(sweep_id) and sweep_id in run.data.tags.get(selection.REUSED_IN_TAG, "").split(",")
 
 
 def log_failure(error: Exception) -> None:
@@ -137,6 +146,84 @@ def normalise_preset(arg: str, presets: Path) -> str:
     return f"experiment={value}"
 
 
+BASIC_SWEEPER = f"{BasicSweeper.__module__}.{BasicSweeper.__name__}"
+
+
+def job_overrides(config: DictConfig) -> list[list[str]]:
+    """The override list of every job of the multirun `config`, in job order: Hydra's basic
+    sweeper's own split of hydra.sweeper.params (a preset's lists) and the command line's overrides."""
+    sweeper = config.hydra.sweeper.get("_target_")
+    if sweeper != BASIC_SWEEPER:
+        raise LookupError(f"hydra.sweeper {sweeper} chooses its jobs as it runs")
+    arguments = [f"{key}={value}" for key, value in (config.hydra.sweeper.params or {}).items()]  # as BasicSweeper._parse_config
+    arguments += list(config.hydra.overrides.task)
+    overrides = OverridesParser.create(config_loader=GlobalHydra.instance().config_loader()).parse_overrides(arguments)
+    return [list(job) for batch in BasicSweeper.split_arguments(overrides, None) for job in batch]
+
+
+def job_configs(config: DictConfig, compose_each: bool = False) -> list[DictConfig]:
+    """The config of every job of the multirun `config`, as its job will see it (without `hydra`),
+    composed by the running Hydra's config loader as the launchers compose it
+    (ConfigLoader.load_sweep_config). One composition takes about 0.2 s, so jobs that choose the
+    same config groups share one, composed with their group overrides (model=..., experiment=...),
+    and each applies its value overrides (seed=1, model.num_gu=4) to a copy, as Hydra applies them
+    after composing; `compose_each` composes every job (tests check both agree)."""
+    loader = GlobalHydra.instance().config_loader()
+    parser = OverridesParser.create(config_loader=loader)
+    bases, jobs = {}, []
+    for job in job_overrides(config):
+        if compose_each:
+            cfg = loader.load_sweep_config(config, job)
+        else:
+            parsed = parser.parse_overrides(job)
+            groups = tuple(o.input_line for o in parsed if loader.repository.group_exists(o.key_or_group))
+            if groups not in bases:
+                bases[groups] = loader.load_sweep_config(config, list(groups))
+            cfg = copy.deepcopy(bases[groups])
+            ConfigLoaderImpl._apply_overrides_to_config([o for o in parsed if o.input_line not in groups], cfg)
+        with open_dict(cfg):
+            del cfg["hydra"]  # as hydra's run_job hands it to the task
+        jobs.append(cfg)
+    return jobs
+
+
+def code_changes(config: DictConfig) -> str:
+    """How many configurations of the multirun `config` will be retrained as new runs because the
+    newest run of their config_hash ran other code (provenance.code_changed: it would have been
+    reused or resumed otherwise), and which commits those runs came from; '' if none."""
+    version, jobs, stores, stale = code_version(), job_configs(config), {}, []
+    for cfg in jobs:
+        uri = cfg.tracking.uri
+        if cfg.get("reuse") != "same_code" or (uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///") :].split("?")[0]).expanduser().exists()):
+            continue  # reuse=any_code (or a bad value, which the job refuses), or a new database: no runs to replace
+        if (uri, cfg.tracking.experiment) not in stores:
+            client = RetryingClient(uri)
+            experiment = client.get_experiment_by_name(cfg.tracking.experiment)
+            stores[uri, cfg.tracking.experiment] = client, experiment and experiment.experiment_id
+        client, experiment_id = stores[uri, cfg.tracking.experiment]
+        key = config_hash(cfg)
+        run = latest_run(client, experiment_id, key) if experiment_id else None
+        if code_changed(run, cfg, Path(cfg.checkpoint_dir) / key / "last.ckpt", version):
+            stale.append(run)
+    if not stale:
+        return ""
+    shas = {run.data.tags.get("git_sha", "unknown") for run in stale}
+    commits = ", ".join(sorted(sha[:7] + ("-dirty" if sha.endswith("-dirty") else "") if sha != "unknown" else "an unknown commit" for sha in shas))
+    return f"{len(stale)} of {len(jobs)} configurations retrained, their code changed (old runs from {commits})"
+
+
+def code_note(config: DictConfig) -> str:
+    """code_changes(config), or why it could not be counted; never raises (the sweep goes on)."""
+    started = time.perf_counter()
+    try:
+        note = code_changes(config)
+    except Exception as error:  # the jobs still decide for themselves, each saying so on its `retraining:` line
+        log.debug("could not count the configurations retrained for changed code", exc_info=error)
+        return f"configurations retrained for changed code not counted ({type(error).__name__}: {str(error).strip().splitlines()[0] if str(error).strip() else ''})"
+    log.debug("counted the configurations retrained for changed code in %.2f s", time.perf_counter() - started)
+    return note
+
+
 @contextlib.contextmanager
 def stop_on_error():
     """Hydra turns a callback's exception into a warning and carries on; a sweep that cannot have
@@ -169,11 +256,18 @@ class SweepCallback(Callback):
             "command": redact(shlex.join(["python", "-m", "bench", *sys.argv[1:]])),  # no user:password@ of a URI
             **source_tags(),  # git_sha among them
             **({"preset": preset} if preset else {}),
+            **({selection.CONTRASTS_TAG: json.dumps(list(config.report.contrasts))} if OmegaConf.select(config, "report.contrasts") else {}),
         }
-        dirty = ": UNCOMMITTED changes to code or config; every run is tagged git_dirty=true" if tags.get("git_dirty") == "true" else ""
-        print(f"sweep {self.sweep_id} from {tags['git_sha']}{dirty}", flush=True)  # the first line, before MLflow's
+        first = f"sweep {self.sweep_id} from {tags['git_sha']}"
+        notes = ["UNCOMMITTED changes to code or config; every run is tagged git_dirty=true"] if tags.get("git_dirty") == "true" else []
         with stop_on_error():
-            check_uri(uri)
+            try:
+                check_uri(uri)
+            except ConfigError:
+                print(": ".join([first, *notes]), flush=True)
+                raise
+            notes += list(filter(None, [code_note(config)]))  # reads MLflow, but creates nothing
+            print(": ".join([first, "; ".join(notes)]) if notes else first, flush=True)  # the first line, before MLflow's
             self.experiment_id = ensure_experiment(uri, config.tracking.experiment)  # creates the database, once, here
             self.parent_id = RetryingClient(uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
         os.environ[SWEEP_ID], os.environ[PARENT_RUN_ID] = self.sweep_id, self.parent_id
@@ -187,15 +281,15 @@ class SweepCallback(Callback):
         uri = config.tracking.uri
         client = RetryingClient(uri)
         folder = self.write_report(uri)
-        jobs = report.sweep_runs(client, [self.experiment_id], self.sweep_id)
+        jobs = selection.sweep_runs(client, [self.experiment_id], self.sweep_id)
         jobs = jobs[jobs.run_id != self.parent_id]
         failed = jobs[jobs.status != "FINISHED"]
         client.set_terminated(self.parent_id, "FINISHED" if folder and not len(failed) else "FAILED")
         if len(failed):
             failed = failed.assign(
-                job=pd.to_numeric(report.column(failed, "tags.sweep_job")).fillna(0),
-                what=report.column(failed, "tags.overrides").where(lambda overrides: overrides != "", failed.run_name),
-                why=report.column(failed, "tags.error").where(lambda error: error != "", failed.status),
+                job=pd.to_numeric(selection.column(failed, "tags.sweep_job")).fillna(0),
+                what=selection.column(failed, "tags.overrides").where(lambda overrides: overrides != "", failed.run_name),
+                why=selection.column(failed, "tags.error").where(lambda error: error != "", failed.status),
             ).sort_values("job")
             lines = [f"sweep {self.sweep_id}: {len(failed)} of {len(jobs)} jobs failed:"]
             lines += [f"  [{run.what}] {run.why}" for run in failed.itertuples()]
@@ -210,5 +304,5 @@ class SweepCallback(Callback):
         except Exception:
             log.exception("sweep %s: the report could not be written; retry with `python -m bench.report %s`", self.sweep_id, self.sweep_id)
             return None
-        print(f"report: {folder / 'report.md'} (also report.html, results.csv); view the sweep: {where_to_view(uri, self.experiment_id, self.parent_id)}", flush=True)
+        print(f"report: {folder / 'report.md'} (also report.html, results.csv, summary.csv, contrasts.csv); view the sweep: {where_to_view(uri, self.experiment_id, self.parent_id)}", flush=True)
         return folder

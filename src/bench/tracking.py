@@ -11,7 +11,6 @@ import os
 import random
 import re
 import sqlite3
-import subprocess
 import tempfile
 import threading
 import time
@@ -24,7 +23,6 @@ import pandas as pd
 from lightning.pytorch.loggers import MLFlowLogger
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
-from mlflow.tracking.context.default_context import DefaultRunContext
 from omegaconf import DictConfig, OmegaConf
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
@@ -47,9 +45,15 @@ def _wait_for_sqlite_locks(connection, _record) -> None:
     if isinstance(connection, sqlite3.Connection):
         connection.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
 
-# Settings that change where results go or how a run looks while it trains, never the results:
-# left out of config_hash, so that changing them neither retrains nor splits a configuration.
-UNHASHED_KEYS = ("tracking", "force", "threads", "checkpoint_dir", "trainer.enable_progress_bar", "trainer.enable_model_summary")
+# Settings that change where results go, how a run looks while it trains or is reported, or whether
+# an old run is reused, never the results: left out of config_hash, so that changing them neither
+# retrains nor splits a configuration (a preset's job and the same job on the command line share
+# one). Dotted paths name nested keys; data.workers is the simulated worlds' generator processes,
+# whose data are bit-identical for any number of them (data/episodes.py).
+UNHASHED_KEYS = (
+    "tracking", "force", "reuse", "threads", "checkpoint_dir", "report", "data.workers", "trainer.enable_progress_bar",
+    "trainer.enable_model_summary",
+)  # fmt: skip
 
 
 def check_uri(uri: str) -> None:
@@ -203,44 +207,14 @@ def config_hash(cfg: DictConfig) -> str:
     return hashlib.sha256(json.dumps(container, sort_keys=True).encode()).hexdigest()[:12]
 
 
-# What a run's results depend on, relative to the repository root: a change here makes its git_sha
-# "-dirty"; written outputs (reports/, a new mlflow.db) do not.
-CODE_PATHS = ("src", "conf", "pyproject.toml", "constraints.txt")
+def latest_run(client: RetryingClient, experiment_id: str, config_hash: str):
+    """The newest run of this configuration in the experiment, or None: the one a rerun skips to,
+    resumes or replaces (checkpoints/<config_hash>/ holds its checkpoints)."""
+    runs = client.search_runs(
+        [experiment_id], filter_string=f"tags.config_hash = '{config_hash}'", order_by=["attributes.start_time DESC"], max_results=1
+    )
+    return runs[0] if runs else None
 
-
-def git_state() -> dict[str, str]:
-    """The checkout this code runs from: {sha, dirty ("true"/"false"), branch, url}; {} outside git."""
-    here = Path(__file__).resolve().parent
-
-    def git(*args: str, cwd: Path = here) -> str:
-        return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, timeout=5).stdout.strip()
-
-    try:
-        sha, root = git("rev-parse", "HEAD"), git("rev-parse", "--show-toplevel")
-        if not sha:
-            return {}
-        dirty = git("status", "--porcelain", "--", *CODE_PATHS, cwd=Path(root or here))
-        return {"sha": sha, "dirty": str(bool(dirty)).lower(), "branch": git("rev-parse", "--abbrev-ref", "HEAD"), "url": redact(git("remote", "get-url", "origin"))}
-    except (OSError, subprocess.SubprocessError):
-        return {}
-
-
-def git_sha(state: dict[str, str] | None = None) -> str:
-    """HEAD's sha, with "-dirty" if code or config differ from it; "unknown" outside git."""
-    state = git_state() if state is None else state
-    return state["sha"] + ("-dirty" if state["dirty"] == "true" else "") if state else "unknown"
-
-
-def source_tags() -> dict[str, str]:
-    """MLflow's standard source and git tags, as mlflow.start_run sets them (its git tags need
-    GitPython; these come from git itself), and the harness's `git_sha` and `git_dirty`."""
-    tags = DefaultRunContext().tags()  # mlflow.user, mlflow.source.name, mlflow.source.type
-    state = git_state()  # once: five git calls
-    tags["git_sha"] = git_sha(state)
-    if state:
-        tags |= {"mlflow.source.git.commit": state["sha"], "mlflow.source.git.branch": state["branch"], "git_dirty": state["dirty"]}
-        tags |= {"mlflow.source.git.repoURL": state["url"]} if state["url"] else {}
-    return tags
 
 
 class RunLogger(MLFlowLogger):

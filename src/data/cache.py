@@ -34,6 +34,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from data import SettingError
+
 log = logging.getLogger(__name__)
 
 
@@ -59,7 +61,7 @@ def ensure_writable(cache_dir: str | os.PathLike) -> Path:
         with tempfile.TemporaryFile(dir=folder):
             pass
     except OSError as error:
-        raise ValueError(
+        raise SettingError(
             f"cache_dir={str(cache_dir)!r} is not a writable folder ({error.strerror or error}): "
             f"set cache_dir to a folder you can write to, e.g. cache_dir=/tmp/bench-cache"
         ) from None

@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from data import SettingError
+
 SPLITS = ("train", "val", "test")
 
 
@@ -96,16 +98,16 @@ class SequenceDataModule(L.LightningDataModule):
     ):
         super().__init__()
         if seq_len < 2:
-            raise ValueError(f"seq_len={seq_len} is too short: a sequence needs at least 2 frames (t = 0 is never scored)")
+            raise SettingError(f"seq_len={seq_len} is too short: a sequence needs at least 2 frames (t = 0 is never scored)")
         if batch_size < 1:
-            raise ValueError(f"batch_size={batch_size} is invalid: use 1 or more")
+            raise SettingError(f"batch_size={batch_size} is invalid: use 1 or more")
         if height < 1 or width < 1:
-            raise ValueError(f"height={height}, width={width} is invalid: both must be positive")
+            raise SettingError(f"height={height}, width={width} is invalid: both must be positive")
         for split in SPLITS:
             if num_sequences.get(split, 0) < 1:
-                raise ValueError(f"num_sequences.{split}={num_sequences.get(split)} is invalid: each split needs at least 1 sequence")
+                raise SettingError(f"num_sequences.{split}={num_sequences.get(split)} is invalid: each split needs at least 1 sequence")
         if num_sequences["train"] < batch_size:
-            raise ValueError(
+            raise SettingError(
                 f"num_sequences.train={num_sequences['train']} is smaller than one batch "
                 f"(batch_size={batch_size}): raise it or lower data.batch_size"
             )

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from data import cache
+from data import SettingError, cache
 from data.datamodule import SPLITS, SequenceDataModule
 
 log = logging.getLogger(__name__)
@@ -34,7 +34,7 @@ Episode = dict[str, np.ndarray]
 
 def positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name}={value!r} is invalid: use an integer, 1 or more")
+        raise SettingError(f"{name}={value!r} is invalid: use an integer, 1 or more")
     return value
 
 
@@ -121,24 +121,24 @@ class EpisodeDataModule(SequenceDataModule):
     ):
         self.supersample = positive_int("supersample", supersample)  # renders supersample x larger, box-averaged down
         if not noise_std >= 0:  # the controllers' AR(1) exploration noise
-            raise ValueError(f"noise_std={noise_std} is invalid: use 0 or more (action units)")
+            raise SettingError(f"noise_std={noise_std} is invalid: use 0 or more (action units)")
         if not 0 <= noise_corr < 1:
-            raise ValueError(f"noise_corr={noise_corr} is invalid: use a correlation in [0, 1)")
+            raise SettingError(f"noise_corr={noise_corr} is invalid: use a correlation in [0, 1)")
         self.noise_std, self.noise_corr = float(noise_std), float(noise_corr)
         episodes = dict(episodes)
         if set(episodes) != set(SPLITS):
-            raise ValueError(f"episodes={episodes} is invalid: give a count for each of {', '.join(SPLITS)}")
+            raise SettingError(f"episodes={episodes} is invalid: give a count for each of {', '.join(SPLITS)}")
         for split in SPLITS:
             positive_int(f"episodes.{split}", episodes[split])
         self.workers = positive_int("workers", workers)
         self.stride = positive_int("stride", stride)
         self.episode_length = positive_int("episode_length", episode_length)
         if episode_length < seq_len:
-            raise ValueError(f"episode_length={episode_length} is shorter than seq_len={seq_len}: an episode must hold a window")
+            raise SettingError(f"episode_length={episode_length} is shorter than seq_len={seq_len}: an episode must hold a window")
         self.windows_per_episode = (episode_length - seq_len) // stride + 1
         train_windows = episodes["train"] * self.windows_per_episode
         if train_windows < batch_size:
-            raise ValueError(
+            raise SettingError(
                 f"episodes.train={episodes['train']} gives {train_windows} training windows, fewer than "
                 f"batch_size={batch_size}: raise episodes.train or episode_length, or lower stride or batch_size"
             )

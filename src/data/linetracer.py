@@ -47,7 +47,9 @@ import numpy as np
 import pybullet
 from PIL import Image, ImageDraw
 
+from data import SettingError
 from data.episodes import EpisodeDataModule
+
 ASSETS = Path(__file__).parent / "assets"
 
 # Time and actuation
@@ -405,10 +407,10 @@ class LineTracerDataModule(EpisodeDataModule):
         loader_workers: int = 0,
     ):
         if not 0 < cf_shift <= 2:
-            raise ValueError(f"cf_shift={cf_shift} is invalid: use a turn in (0, 2] action units")
+            raise SettingError(f"cf_shift={cf_shift} is invalid: use a turn in (0, 2] action units")
         tracks = tuple(tracks)
         if not tracks or not set(tracks) <= set(TRACK_KINDS):
-            raise ValueError(f"tracks={list(tracks)} is invalid: use a non-empty list of {', '.join(TRACK_KINDS)}")
+            raise SettingError(f"tracks={list(tracks)} is invalid: use a non-empty list of {', '.join(TRACK_KINDS)}")
         super().__init__(
             height=height, width=width, seq_len=seq_len, batch_size=batch_size,
             episodes=episodes if episodes is not None else {"train": 60, "val": 8, "test": 16},

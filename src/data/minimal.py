@@ -6,6 +6,17 @@ up). The object wraps around the borders. Policies:
 - `random`: an i.i.d. action each step, so the next frame is knowable only from the action;
 - `sticky`: keep the previous action, switch to a random one with probability `switch_prob`;
 - `constant`: one action per sequence (the paper's figures).
+
+The splits share no sequence, whatever their sizes. A sequence is its start cell and the actions
+a_0..a_{T-2} that make its frames (a_{T-1} makes no frame in the window). A seeded hash of the
+start cell and a_0..a_{T-3}, the sequence without its last scored action, maps it to u in [0, 1)
+(`sequence_u`), and u partitions sequence space into fixed shares (`SHARES`): train u < 0.8, val
+0.8 <= u < 0.9, test u >= 0.9. Each split draws candidates from its own split seed and keeps those
+in its part until it has `num_sequences[split]` (copies within a split are allowed), so the parts do
+not depend on the split sizes: a larger test split leaves the training data as it is. Leaving
+a_{T-2} out of the hash puts a sequence and its counterfactual (the same with another a_{T-2}) in one
+part, so no split's counterfactual sequence is another split's sequence either. The counterfactual
+actions are drawn after the selection, from the split's generator.
 """
 
 from __future__ import annotations
@@ -13,13 +24,26 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from data.datamodule import SequenceDataModule
+from data import SettingError
+from data.datamodule import SPLITS, SequenceDataModule
 
 MOVES = {  # action index -> (d_row, d_col)
     "right_down": [(0, 1), (1, 0)],
     "four": [(0, 1), (1, 0), (0, -1), (-1, 0)],
 }
 POLICIES = ("random", "sticky", "constant")
+SHARES = {"train": (0.0, 0.8), "val": (0.8, 0.9), "test": (0.9, 1.0)}  # each split's part of sequence space: lo <= u < hi
+MAX_CANDIDATES = 1000  # a split gives up (SettingError) after 1000 x num_sequences / its share candidates: its part is (nearly) empty
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX = (np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB))
+
+
+def _mix(h: np.ndarray) -> np.ndarray:
+    """SplitMix64's finaliser: a bijection of uint64 that scatters every input bit over the output."""
+    h = (h ^ (h >> np.uint64(30))) * _MIX[0]
+    h = (h ^ (h >> np.uint64(27))) * _MIX[1]
+    return h ^ (h >> np.uint64(31))
 
 
 class MinimalDataModule(SequenceDataModule):
@@ -27,11 +51,11 @@ class MinimalDataModule(SequenceDataModule):
 
     def __init__(self, policy: str = "random", actions: str = "right_down", switch_prob: float = 0.1, **kwargs):
         if policy not in POLICIES:
-            raise ValueError(f"policy={policy!r} is unknown: use one of {', '.join(POLICIES)}")
+            raise SettingError(f"policy={policy!r} is unknown: use one of {', '.join(POLICIES)}")
         if actions not in MOVES:
-            raise ValueError(f"actions={actions!r} is unknown: use one of {', '.join(MOVES)}")
+            raise SettingError(f"actions={actions!r} is unknown: use one of {', '.join(MOVES)}")
         if not 0.0 <= switch_prob <= 1.0:
-            raise ValueError(f"switch_prob={switch_prob} is invalid: use a probability in [0, 1]")
+            raise SettingError(f"switch_prob={switch_prob} is invalid: use a probability in [0, 1]")
         super().__init__(**kwargs)
         self.policy, self.actions_name, self.switch_prob = policy, actions, switch_prob
         self.moves = np.array(MOVES[actions])
@@ -69,11 +93,47 @@ class MinimalDataModule(SequenceDataModule):
     def one_hot(self, action_indices: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.eye(self.action_dim, dtype=np.float32)[action_indices])
 
+    def sequence_u(self, start: np.ndarray, action_indices: np.ndarray) -> np.ndarray:
+        """Each sequence's place u in [0, 1) in sequence space, [N]: a hash of the world's seed, the
+        start cell (start [N, 2]) and a_0..a_{T-3} (action_indices [N, T]), the same for every split."""
+        key = np.random.SeedSequence([self.seed, len(SPLITS)]).generate_state(1, np.uint64)[0]  # no split seed's stream
+        h = np.full(len(start), key, dtype=np.uint64)
+        for column in (start[:, 0], start[:, 1], *action_indices[:, : self.seq_len - 2].T):
+            h = _mix((h ^ column.astype(np.uint64)) + _GOLDEN)
+        return (h >> np.uint64(11)).astype(np.float64) * 2.0**-53
+
+    def _select(self, split: str, rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """`count` sequences from `split`'s part of sequence space: start [count, 2], actions [count, T]."""
+        low, high = SHARES[split]
+        starts, actions, kept, drawn = [], [], 0, 0
+        while kept < count:
+            if drawn > MAX_CANDIDATES * count / (high - low):
+                distinct = self.height * self.width * self.action_dim ** (1 if self._constant else self.seq_len - 1)
+                raise SettingError(
+                    f"num_sequences.{split}={count}: only {kept} of {drawn} sequences drawn fall in the {split} split's "
+                    f"part of sequence space ({low} <= u < {high}); this world has {distinct} distinct sequences "
+                    f"(height={self.height} x width={self.width} starts, action_dim={self.action_dim}, seq_len={self.seq_len}, "
+                    f"policy={self.policy}), too few to split: raise height, width or seq_len"
+                )
+            batch = int(1.2 * (count - kept) / (high - low)) + 16
+            start = np.stack([rng.integers(self.height, size=batch), rng.integers(self.width, size=batch)], axis=1)
+            indices = self._action_indices(rng, batch)
+            u = self.sequence_u(start, indices)
+            inside = (low <= u) & (u < high)
+            starts.append(start[inside])
+            actions.append(indices[inside])
+            kept, drawn = kept + int(inside.sum()), drawn + batch
+        return np.concatenate(starts)[:count], np.concatenate(actions)[:count]
+
+    @property
+    def _constant(self) -> bool:
+        """Whether every sequence keeps its first action (then a sequence is its start and a_0)."""
+        return self.policy == "constant" or (self.policy == "sticky" and self.switch_prob == 0)
+
     def generate(self, split: str, seed: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng(seed)
         count = self.num_sequences[split]
-        start = np.stack([rng.integers(self.height, size=count), rng.integers(self.width, size=count)], axis=1)
-        action_indices = self._action_indices(rng, count)
+        start, action_indices = self._select(split, rng, count)
         rows, cols, wrapped = self.rollout(start, action_indices)
         # Counterfactual: another action in place of a_{T-2}, and the x_{T-1} it would produce.
         shift = rng.integers(1, self.action_dim, size=count)

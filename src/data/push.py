@@ -18,13 +18,19 @@ Every control step of DT = 0.1 s (24 physics substeps of 1/240 s):
    displacement, kept inside the tray, into joint angles, which the joints' position servos reach
    within the step; that yields x_{t+1}. Whether the pusher touched an object during the step
    (PyBullet contact points) is the frame's flag `subset/contact`: x_{t+1} is a pushed frame.
+   Whether an object in view moved more than MOVED (3 mm, a quarter pixel at 32 x 32) in the
+   table plane during the step is its flag `subset/moved`: something moved in x_{t+1}.
 
 The policy pushes: it picks an object and a direction toward a random point of the tray, moves to
 a spot behind the object, then through it for a few steps, and picks again when the push is done,
 now and then at random (`switch_prob`), or when it cannot reach the spot; 30% of its choices are a
 move to a random point instead. AR(1) noise (`noise_std`, `noise_corr`) is added to every command.
-With the defaults 59-67% of the frames are pushed ones (measured per split at seed 0; the
-datamodule's `contact_share`): 3 objects crowd a 38 cm tray, and moves graze them too.
+With the defaults 61% of the frames x_t, t >= 1, are pushed ones and 52-55% moved ones (measured
+at seed 0: contact train 61.5%, val 60.9%, test 60.5%; moved 52.2%, 49.0%, 55.4%; the datamodule's
+`contact_share` and `moved_share`): the policy pushes most of the time. The two subsets overlap but
+neither holds the other: 12% of all frames are touches that moved nothing by 3 mm (grazes, an
+object held against the rim or another), and 3% moved an object with no touch (it slides on after
+a push, or another object pushed it on).
 
 Counterfactual frames, as in the line tracer: for the step that ends each window, the state before
 a_{T-2} is saved, the action is replaced by `cf_action` = a_{T-2} turned by +-`cf_angle` degrees
@@ -44,6 +50,7 @@ import numpy as np
 import pybullet
 import torch
 
+from data import SettingError
 from data.episodes import EpisodeDataModule, positive_int
 
 ASSETS = Path(__file__).parent / "assets"
@@ -66,6 +73,16 @@ VIEW = 0.40  # table seen across the frame
 CAMERA_HEIGHT = 1.0
 TABLE_COLOUR = (0.78, 0.72, 0.62)
 RIM_COLOUR = (0.45, 0.35, 0.28)
+
+# `subset/moved`: x_{t+1} is a moved frame if step t displaced an object in view (its centre within
+# +-VIEW/2 before or after the step) by more than MOVED in the table plane. 3 mm is about one pixel
+# of the 4x supersampled render (3.1 mm) and 0.24 pixels at 32 x 32; smaller moves may change no
+# rendered pixel. Measured over the default episodes of seed 0 (all splits, 7,788 frames x_t, t >= 1):
+# per-step largest displacement is < 0.01 mm (at rest) in 27% of frames, 0.01-3 mm in 20%, 3-50 mm
+# (the tip pushes at 15-30 mm a step) in 50%; frames flagged at 0.1 mm: 65%, 1 mm: 58%, 3 mm: 52%,
+# 5 mm: 48%, 10 mm (0.8 px): 39% (pushed frames: 61%). Left out: objects out of view (about 1 in 4
+# episodes squeezes one over the rim and off the table, where it falls for the rest of it).
+MOVED = 0.003  # m: 0.24 pixels at 32 x 32
 
 # Objects: shapes and colours an episode's seed chooses from, half-sizes and masses it draws.
 SHAPES = ("box", "cylinder", "long_box")
@@ -250,6 +267,15 @@ class Simulator:
         return frame
 
 
+def displacement(before: np.ndarray, after: np.ndarray) -> float:
+    """The largest distance an object moved in the table plane between `before` and `after`
+    ([objects, 2], `Simulator.positions()`), among the objects in view (centre within +-VIEW/2)
+    at either time; 0.0 if none is."""
+    seen = (np.abs(before) <= VIEW / 2).all(axis=1) | (np.abs(after) <= VIEW / 2).all(axis=1)
+    moved = np.linalg.norm(after - before, axis=1)[seen]
+    return float(moved.max()) if moved.size else 0.0
+
+
 class Pusher:
     """The pushing policy: to a spot behind an object, then through it toward a point of the tray;
     now and then (FREE_MOVES of the choices) to a random point instead, as a robot repositions.
@@ -331,7 +357,8 @@ class EpisodeSettings:
 
 def run_episode(settings: EpisodeSettings, seed: Sequence[int]) -> dict[str, np.ndarray]:
     """Push for one episode: frames [L, 3, H, W], actions [L, 2], subset/contact [L] (the step that
-    made x_t touched an object; never x_0), tip [L, 2] (the end effector in pixels: column, row),
+    made x_t touched an object; never x_0), subset/moved [L] (that step moved an object in view by
+    more than MOVED; never x_0), tip [L, 2] (the end effector in pixels: column, row),
     cf_actions [P, 2], cf_frames [P, 3, H, W]. Separate random streams for the scene, the policy and
     the counterfactuals keep the factual episode independent of where the probes are taken."""
     scene_rng, policy_rng, cf_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(list(seed)).spawn(3))
@@ -340,7 +367,7 @@ def run_episode(settings: EpisodeSettings, seed: Sequence[int]) -> dict[str, np.
     length, shape = settings.length, (3, settings.height, settings.width)
     episode = {
         "frames": np.zeros((length, *shape), np.float32), "actions": np.zeros((length, 2), np.float32),
-        "subset/contact": np.zeros(length, bool), "tip": np.zeros((length, 2), np.float32),
+        "subset/contact": np.zeros(length, bool), "subset/moved": np.zeros(length, bool), "tip": np.zeros((length, 2), np.float32),
         "cf_actions": np.zeros((len(settings.probes), 2), np.float32), "cf_frames": np.zeros((len(settings.probes), *shape), np.float32),
     }  # fmt: skip
     probe_index = {step: i for i, step in enumerate(settings.probes)}
@@ -354,9 +381,11 @@ def run_episode(settings: EpisodeSettings, seed: Sequence[int]) -> dict[str, np.
                 i = probe_index[t]
                 episode["cf_actions"][i] = counterfactual(episode["actions"][t], settings.cf_angle, cf_rng)
                 episode["cf_frames"][i] = sim.probe(episode["cf_actions"][i])
+            before = sim.positions()
             touched = sim.step(episode["actions"][t])
             if t + 1 < length:
                 episode["subset/contact"][t + 1] = touched
+                episode["subset/moved"][t + 1] = displacement(before, sim.positions()) > MOVED
     return episode
 
 
@@ -369,8 +398,9 @@ def pixels(point: np.ndarray, height: int, width: int) -> np.ndarray:
 class PushDataModule(EpisodeDataModule):
     """Windows of pushing episodes; every split is whole episodes with scenes of its own.
 
-    Settings are described in conf/data/push.yaml; `subset/contact` makes every run log
-    test/mse_contact, the error on the frames that a push made.
+    Settings are described in conf/data/push.yaml; `subset/contact` and `subset/moved` make every
+    run log test/mse_contact and test/mse_moved, the error on the frames that a push made and on
+    those in which an object moved (and copy-last's on the same frames).
     """
 
     world = "push"
@@ -400,16 +430,16 @@ class PushDataModule(EpisodeDataModule):
         loader_workers: int = 0,
     ):
         if channels != 3:
-            raise ValueError(f"channels={channels} is invalid: the push world renders RGB, set channels=3")
+            raise SettingError(f"channels={channels} is invalid: the push world renders RGB, set channels=3")
         positive_int("objects", objects)
         if objects > MAX_OBJECTS:
-            raise ValueError(f"objects={objects} is invalid: use 1 to {MAX_OBJECTS} (more may not fit in the tray)")
+            raise SettingError(f"objects={objects} is invalid: use 1 to {MAX_OBJECTS} (more may not fit in the tray)")
         if height != width:
-            raise ValueError(f"height={height}, width={width} is invalid: the camera sees a square, use equal sizes (e.g. 32 or 64)")
+            raise SettingError(f"height={height}, width={width} is invalid: the camera sees a square, use equal sizes (e.g. 32 or 64)")
         if not 0 <= switch_prob <= 1:
-            raise ValueError(f"switch_prob={switch_prob} is invalid: use a probability in [0, 1]")
+            raise SettingError(f"switch_prob={switch_prob} is invalid: use a probability in [0, 1]")
         if not 0 < cf_angle <= 180:
-            raise ValueError(f"cf_angle={cf_angle} is invalid: use a turn in (0, 180] degrees")
+            raise SettingError(f"cf_angle={cf_angle} is invalid: use a turn in (0, 180] degrees")
         super().__init__(
             height=height, width=width, seq_len=seq_len, batch_size=batch_size,
             episodes=episodes if episodes is not None else {"train": 96, "val": 12, "test": 24},
@@ -440,6 +470,11 @@ class PushDataModule(EpisodeDataModule):
         """The share of frames x_t, t >= 1, that a push made."""
         self.setup()
         return float(self.episode_data[split]["subset/contact"][:, 1:].float().mean())
+
+    def moved_share(self, split: str = "train") -> float:
+        """The share of frames x_t, t >= 1, in which an object moved (by more than MOVED)."""
+        self.setup()
+        return float(self.episode_data[split]["subset/moved"][:, 1:].float().mean())
 
     def example_sequences(self) -> dict[str, dict]:
         """Test episode 0's first frames, with the tip's position for the action arrows."""

@@ -24,6 +24,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from models import SettingError
 from models.prednet import PredNet
 
 GATES = {
@@ -36,13 +37,13 @@ GATES = {
 class AFAPredNet(PredNet):
     def __init__(self, num_gu: int = 2, mlp_hidden: int = 4, gate: str = "softmax", action_dim: int = 2, **prednet_kwargs):
         if num_gu < 1:
-            raise ValueError(f"num_gu={num_gu} is invalid: use 1 or more generative units per layer")
+            raise SettingError(f"num_gu={num_gu} is invalid: use 1 or more generative units per layer")
         if mlp_hidden < 1:
-            raise ValueError(f"mlp_hidden={mlp_hidden} is invalid: use 1 or more hidden units (the paper uses 4)")
+            raise SettingError(f"mlp_hidden={mlp_hidden} is invalid: use 1 or more hidden units (the paper uses 4)")
         if gate not in GATES:
-            raise ValueError(f"gate={gate!r} is unknown: use one of {', '.join(GATES)}")
+            raise SettingError(f"gate={gate!r} is unknown: use one of {', '.join(GATES)}")
         if action_dim < 1:
-            raise ValueError(f"action_dim={action_dim}: AFA-PredNet needs a world with actions")
+            raise SettingError(f"action_dim={action_dim}: AFA-PredNet needs a world with actions")
         self.num_units = num_gu
         super().__init__(action_dim=action_dim, **prednet_kwargs)
         self.gate = gate

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 from torch import Tensor
 
+from models import SettingError
 from models.prednet import PredNet
 
 
 class ConcatPredNet(PredNet):
     def __init__(self, action_dim: int = 2, **prednet_kwargs):
         if action_dim < 1:
-            raise ValueError(f"action_dim={action_dim}: the action-concat model needs a world with actions")
+            raise SettingError(f"action_dim={action_dim}: the action-concat model needs a world with actions")
         self._extra_channels = action_dim
         super().__init__(action_dim=action_dim, **prednet_kwargs)
 

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models import SettingError
 from models.prednet import channels_last, frames_channels_last, satlu
 
 ACTION_MODES = ("none", "concat")
@@ -68,15 +69,15 @@ class ConvLSTMPredictor(nn.Module):
         super().__init__()
         hidden_sizes = list(hidden_sizes)
         if action not in ACTION_MODES:
-            raise ValueError(f"action={action!r} is unknown: use one of {', '.join(ACTION_MODES)}")
+            raise SettingError(f"action={action!r} is unknown: use one of {', '.join(ACTION_MODES)}")
         if readout not in READOUTS:
-            raise ValueError(f"readout={readout!r} is unknown: use one of {', '.join(READOUTS)}")
+            raise SettingError(f"readout={readout!r} is unknown: use one of {', '.join(READOUTS)}")
         if not hidden_sizes or min(hidden_sizes) < 1:
-            raise ValueError(f"hidden_sizes={hidden_sizes} is invalid: give at least one layer, each with 1 or more channels")
+            raise SettingError(f"hidden_sizes={hidden_sizes} is invalid: give at least one layer, each with 1 or more channels")
         factor = 2 ** (len(hidden_sizes) - 1)
         for name, size in (("height", height), ("width", width)):
             if size is not None and size % factor:
-                raise ValueError(f"{name}={size} does not divide by 2^(layers-1) = {factor}: use a multiple of {factor} or fewer layers")
+                raise SettingError(f"{name}={size} does not divide by 2^(layers-1) = {factor}: use a multiple of {factor} or fewer layers")
         self.channels, self.readout_kind, self.pixel_max, self.forget_bias = channels, readout, pixel_max, forget_bias
         self.action_channels = action_dim if action == "concat" else 0
         inputs = [channels] + hidden_sizes[:-1]

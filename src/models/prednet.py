@@ -32,6 +32,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models import SettingError
+
 
 CLOSED_LOOP_MODES = ("lotter", "zero_error")  # see PredNet.run
 
@@ -97,24 +99,24 @@ class PredNet(nn.Module):
         super().__init__()
         stack_sizes, r_stack_sizes = list(stack_sizes), list(r_stack_sizes)
         if closed_loop not in CLOSED_LOOP_MODES:
-            raise ValueError(f"closed_loop={closed_loop!r} is unknown: use one of {', '.join(CLOSED_LOOP_MODES)}")
+            raise SettingError(f"closed_loop={closed_loop!r} is unknown: use one of {', '.join(CLOSED_LOOP_MODES)}")
         self.closed_loop = closed_loop
         if len(stack_sizes) != len(r_stack_sizes):
-            raise ValueError(
+            raise SettingError(
                 f"stack_sizes={stack_sizes} and r_stack_sizes={r_stack_sizes} differ in length: give one entry per layer in each"
             )
         if not all(isinstance(n, int) and n >= 1 for n in stack_sizes + r_stack_sizes):
-            raise ValueError(f"stack_sizes={stack_sizes}, r_stack_sizes={r_stack_sizes}: every channel count must be an integer of at least 1")
+            raise SettingError(f"stack_sizes={stack_sizes}, r_stack_sizes={r_stack_sizes}: every channel count must be an integer of at least 1")
         self.num_layers = len(stack_sizes)
         weights = layer_loss_weights if layer_loss_weights is not None else [1.0] + [0.0] * (self.num_layers - 1)
         if error_power not in (1, 2):
-            raise ValueError(f"error_power={error_power} is invalid: use 1 (mean of E, Lotter et al.) or 2 (mean of E squared)")
+            raise SettingError(f"error_power={error_power} is invalid: use 1 (mean of E, Lotter et al.) or 2 (mean of E squared)")
         if len(weights) != self.num_layers:
-            raise ValueError(f"layer_loss_weights={list(weights)} needs {self.num_layers} entries, one per layer")
+            raise SettingError(f"layer_loss_weights={list(weights)} needs {self.num_layers} entries, one per layer")
         factor = 2 ** (self.num_layers - 1)
         for name, size in (("height", height), ("width", width)):
             if size is not None and size % factor:
-                raise ValueError(
+                raise SettingError(
                     f"{name}={size} does not divide by 2^(layers-1) = {factor} for {self.num_layers} layers: "
                     f"use a multiple of {factor} or fewer layers"
                 )
@@ -239,7 +241,7 @@ class PredNet(nn.Module):
         """
         mode = closed_loop or self.closed_loop
         if mode not in CLOSED_LOOP_MODES:
-            raise ValueError(f"closed_loop={mode!r} is unknown: use one of {', '.join(CLOSED_LOOP_MODES)}")
+            raise SettingError(f"closed_loop={mode!r} is unknown: use one of {', '.join(CLOSED_LOOP_MODES)}")
         batch, steps, _, height, width = frames.shape
         state = self.initial_state(batch, height, width, frames)
         frames = frames_channels_last(frames)

@@ -68,6 +68,7 @@ def child_harness(args, overrides: list[str]) -> dict:
     from mlflow.tracking import MlflowClient
 
     import bench.app
+    import bench.provenance
     import bench.tracking
     import data.datamodule
     from bench.task import PredictionTask
@@ -93,7 +94,8 @@ def child_harness(args, overrides: list[str]) -> dict:
     ledger.wrap(PredictionTask, "training_step", "train")
     ledger.wrap(bench.app, "flops_per_frame", "test")
     ledger.wrap(bench.app, "log_artifacts", "artifacts")
-    ledger.wrap(bench.tracking, "git_state", "git")
+    ledger.wrap(bench.provenance, "git_state", "git")
+    ledger.wrap(bench.provenance, "code_version", "git")
 
     sys.argv = ["bench", *overrides]
     main_start = time.perf_counter()
