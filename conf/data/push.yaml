@@ -14,7 +14,7 @@ width: 32
 channels: 3               # RGB; the models' input channels follow it
 seq_len: 10               # frames per window T
 stride: 5                 # a window starts every `stride` frames of an episode (windows overlap)
-batch_size: 8             # the default run ends 24% below copy-last at 8, 13% at 16 (same epochs, about the same time)
+batch_size: 8             # chosen on val: afa, default run (8 epochs), seed 0, val/mse 0.00239 at 8 against 0.00275 at 16
 episodes: {train: 96, val: 12, test: 24}   # episodes per split; each has its own scene
 episode_length: 60        # frames per episode (6 s)
 supersample: 4            # render 4x larger (128 x 128) and box-average down: anti-aliased edges
