@@ -144,6 +144,9 @@ def contrast_lines(table: pd.DataFrame) -> list[str]:
     for (a, b), group in table.groupby(["A", "B"], sort=False):
         parts = []
         for row in group.itertuples():
+            if math.isnan(row.holm):  # one paired seed: a ratio, nothing to test
+                parts.append(f"{row.metric} ratio {row.ratio:.3g}, lower on {row.a_lower} of {row.n}: {verdict(row)}")
+                continue
             interval_text = "" if math.isnan(row.low) else f", 95% CI {row.low:.3g}–{row.high:.3g}"
             parts.append(f"{row.metric} ratio {row.ratio:.3g}{interval_text}, Holm p = {row.holm:.2g}, lower on {row.a_lower} of {row.n} seeds: {verdict(row)}")
         lines.append(f"`{a}` / `{b}`: " + "; ".join(parts) + ".")
