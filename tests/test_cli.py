@@ -81,6 +81,9 @@ def test_afa_run_logs_everything(workdir):
     assert "config_hash" not in evaluated.data.tags and evaluated.data.metrics["test/mse"] > 0
     refused = run_cli([run.info.run_id, "model.num_gu=4"], workdir, module="bench.evaluate")
     assert refused.returncode == 2 and refused.stderr.strip().splitlines()[-1].startswith("error: 'model.num_gu=4': only KEY=VALUE overrides of data.* and eval.*")
+    tiny = [run.info.run_id, "data.height=1", "data.width=1", "data.seq_len=2", "eval.context=1", "eval.horizon=1"]  # one sequence: nothing to split
+    tiny = run_cli(tiny, workdir, module="bench.evaluate")
+    assert tiny.returncode == 2 and tiny.stderr.strip().splitlines()[-1].startswith("error: data.num_sequences."), tiny.stderr[-2000:]
 
 
 def test_trainer_arguments_need_no_plus_and_max_steps_ends_with_a_validation(workdir):

@@ -23,7 +23,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from bench import figures, lineage, sweep, tracking, trainer_args  # noqa: F401 (trainer_args registers the trainer/lightning config)
 from bench.callbacks import EpochLines, PlateauStopping, TrainThroughput, ValidateAtMaxSteps, stopping_reason
-from bench.components import build
+from bench.components import build, set_up
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.provenance import REUSE_MODES, code_changed, code_of, same_code, source_tags
@@ -31,7 +31,6 @@ from bench.task import PredictionTask
 from bench.tracking import (
     RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, log_config, log_results, resolved_config, where_to_view,
 )  # fmt: skip
-from data import SettingError as DataSettingError
 from models.prednet import CLOSED_LOOP_MODES
 
 log = logging.getLogger("bench")
@@ -127,10 +126,7 @@ def prepare(cfg: DictConfig):
     datamodule = build("data", cfg.data)
     model = build("model", cfg.model, action_dim=datamodule.action_dim)
     check_settings(cfg, datamodule, model)
-    try:
-        datamodule.setup()
-    except DataSettingError as error:  # checks that need the generated data (minimal: sequences per split; cache_dir)
-        raise ConfigError.from_component("data", error) from error
+    set_up(datamodule)
     return datamodule, model
 
 

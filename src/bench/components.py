@@ -67,3 +67,12 @@ def check_arguments(group: str, node: DictConfig, kwargs: dict) -> None:
     for p in parameters:
         if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.default is p.empty and p.name not in given:
             raise ConfigError(f"{group}.{p.name} is missing: {target.__qualname__} needs it; set {group}.{p.name}=VALUE")
+
+
+def set_up(datamodule) -> None:
+    """datamodule.setup(), with the world's checks that need its generated data (the minimal world's
+    sequences per split, a cache_dir it cannot write) as a one-line ConfigError."""
+    try:
+        datamodule.setup()
+    except DataSettingError as error:
+        raise ConfigError.from_component("data", error) from error

@@ -26,7 +26,7 @@ from omegaconf import OmegaConf
 
 from bench import lineage
 from bench.app import check_settings, log_artifacts, print_results, test
-from bench.components import build
+from bench.components import build, set_up
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.provenance import source_tags
@@ -66,7 +66,7 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
         model.closed_loop = cfg.eval.closed_loop
     datamodule = build("data", cfg.data)
     check_settings(cfg, datamodule, model)
-    datamodule.setup()
+    set_up(datamodule)
     task = PredictionTask(model, None, Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets))
     trainer = build("trainer", cfg.trainer, logger=False, callbacks=[], enable_progress_bar=False, enable_checkpointing=False)
 
