@@ -21,7 +21,7 @@ from mlflow.entities import Param, RunTag
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench import figures, lineage, sweep, tracking, trainer_args  # noqa: F401 (trainer_args registers the trainer/lightning config)
+from bench import figures, lineage, sweep, trainer_args  # noqa: F401 (trainer_args registers the trainer/lightning config)
 from bench.callbacks import EpochLines, PlateauStopping, TrainThroughput, ValidateAtMaxSteps, stopping_reason
 from bench.components import build, set_up
 from bench.errors import ConfigError
@@ -29,7 +29,7 @@ from bench.metrics import Evaluation
 from bench.provenance import REUSE_MODES, code_changed, code_of, same_code, source_tags
 from bench.task import PredictionTask
 from bench.tracking import (
-    RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, log_config, log_results, resolved_config, where_to_view,
+    RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, latest_run, log_config, log_results, resolved_config, where_to_view,
 )  # fmt: skip
 from models.prednet import CLOSED_LOOP_MODES
 
@@ -223,13 +223,6 @@ def retraining_line(previous, tags: dict[str, str]) -> str:
         f"retraining: config_hash {tags['config_hash']} has {status} run {run_id} from code {code_of(previous)}{what}, "
         f"this code is {this}; the old run stays as it is (reuse=any_code would {'reuse' if status == 'FINISHED' else 'resume'} it)"
     )
-
-
-def latest_run(client: RetryingClient, experiment_id: str, config_hash: str):
-    """The newest run of this configuration in the experiment, or None: the one a rerun skips to,
-    resumes or replaces (checkpoints/<config_hash>/ holds its checkpoints); the sweep's first line
-    asks the same (bench.tracking.latest_run)."""
-    return tracking.latest_run(client, experiment_id, config_hash)
 
 
 def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClient, run_id: str, checkpoints: Path, resume: Path | None):

@@ -32,7 +32,7 @@ import pandas as pd
 from bench import report_plots
 from bench.render import to_html, to_markdown
 from bench.selection import Selection, column, labels, natural, select_runs, settings_of, swept_keys
-from bench.stats import interval
+from bench.stats import Interval, interval
 from bench.verdicts import BASELINE, HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, stopping, trained
 
 TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
@@ -106,9 +106,13 @@ def write_report(
 # --- the report -------------------------------------------------------------------------------
 
 
-def cell(metric: str, values) -> str:
+def over_seeds(metric: str, values) -> Interval:
+    """The metric's values over seeds as an Interval on its own scale: the log scale for errors."""
+    return interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=metric not in SIGNED)
+
+
+def cell(metric: str, centre: Interval) -> str:
     """A configuration's value: geometric mean and 95% CI for errors, mean ± half-width otherwise."""
-    centre = interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=metric not in SIGNED)
     if math.isnan(centre.centre):
         return "—"
     if metric == "params":
@@ -291,9 +295,9 @@ def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: 
         text = {**(setting or {"configuration": label}), "n": f"{len(done)}" + (f" ({budget} at budget)" if budget else "") + (f" (+{failed} failed)" if failed else "")}
         for metric in metrics:
             values = done.get(f"metrics.{metric}", pd.Series(dtype=float))
-            centre = interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=metric not in SIGNED)
+            centre = over_seeds(metric, values)
             row.update({f"{metric}_centre": centre.centre, f"{metric}_low": centre.low, f"{metric}_high": centre.high})
-            text[metric] = cell(metric, values)
+            text[metric] = cell(metric, centre)
         numeric.append(row)
         shown.append(text)
     if not finished.empty:
@@ -302,7 +306,7 @@ def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: 
             values = per_seed_baseline(finished, BASELINE + metric.removeprefix(HEADLINE))
             centre = interval(values)
             row.update({f"{metric}_centre": centre.centre, f"{metric}_low": centre.low, f"{metric}_high": centre.high} | ({"n": centre.n} if metric == HEADLINE else {}))
-            text.update({metric: cell(metric, values)} | ({"n": str(centre.n)} if metric == HEADLINE else {}))
+            text.update({metric: cell(metric, centre)} | ({"n": str(centre.n)} if metric == HEADLINE else {}))
         numeric.append(row)
         shown.append(text)
     return pd.DataFrame(numeric), pd.DataFrame(shown).fillna("—")
@@ -344,7 +348,7 @@ def closed_loop_table(histories: pd.DataFrame, finished: pd.DataFrame, order: li
             points = mine[mine.key == key].pivot_table(index="step", columns="run_id", values="value")
             row = {"configuration": label, "closed loop": mode}
             for h, values in points.iterrows():
-                row[f"h={h}"] = cell(key, values)
+                row[f"h={h}"] = cell(key, over_seeds(key, values))
             rows.append(row)
     return pd.DataFrame(rows).fillna("—")
 
