@@ -179,9 +179,13 @@ class Daemons:
             log.close()
 
 
+PG_PASSWORD = "alices-password"  # of the role `alice` in the postgres fixture's cluster
+
+
 @pytest.fixture(scope="session")
 def postgres():
-    """A PostgreSQL cluster in a temporary folder on a free loopback port: its mlflow database's URI.
+    """A PostgreSQL cluster in a temporary folder on a free loopback port: its mlflow database's URI
+    (user `bench`, trusted; the role `alice` logs in with PG_PASSWORD).
     PostgreSQL refuses to run as root; as root it runs as BENCH_PG_USER (default `nobody`)."""
     folder_bin = postgres_bin()
     if folder_bin is None:
@@ -203,6 +207,8 @@ def postgres():
 
     try:
         pg(str(folder_bin / "initdb"), "-D", str(data), "-U", "bench", "-A", "trust", "-E", "UTF8", "--no-sync")
+        hba = data / "pg_hba.conf"  # its first matching line decides: `alice` logs in by password (tests of a refused login)
+        hba.write_text(f"host all alice 127.0.0.1/32 scram-sha-256\n{hba.read_text()}")
         options = f"-p {port} -k {folder} -c listen_addresses=127.0.0.1 -c fsync=off -c full_page_writes=off"
         pg(str(folder_bin / "pg_ctl"), "-D", str(data), "-o", options, "-l", str(folder / "postgres.log"), "-w", "-t", "60", "start")
     except subprocess.CalledProcessError as error:
@@ -211,6 +217,7 @@ def postgres():
     try:
         with psycopg.connect(f"postgresql://bench@127.0.0.1:{port}/postgres", autocommit=True) as connection:
             connection.execute("CREATE DATABASE mlflow")
+            connection.execute(f"CREATE ROLE alice LOGIN PASSWORD '{PG_PASSWORD}'")
         yield f"postgresql://bench@127.0.0.1:{port}/mlflow"
     finally:
         subprocess.run([*as_user, str(folder_bin / "pg_ctl"), "-D", str(data), "-m", "immediate", "-w", "stop"], cwd=folder, capture_output=True, timeout=60)

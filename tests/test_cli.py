@@ -147,6 +147,23 @@ BAD_INPUTS = [
     (["tracking.uri=file:./mlruns"], "tracking.uri=file:./mlruns is MLflow's retired file store: use tracking.uri=sqlite:///mlflow.db"),
     (["tracking.uri=./mlruns"], "tracking.uri=./mlruns is MLflow's retired file store"),
     (["data=linetracer", "data.cache_dir=/proc/bench-cache"], "data.cache_dir='/proc/bench-cache' is not a writable folder"),
+    # trainer.*: the type from Lightning's signature, then Lightning's own checks of the value
+    (["trainer.max_steps=abc"], "trainer.max_steps='abc' is invalid: use a whole number, or -1 for no limit"),
+    (["trainer.max_steps=1.5"], "trainer.max_steps=1.5 is invalid: use a whole number, or -1 for no limit"),
+    (["trainer.max_steps=-5"], "trainer.max_steps=-5 is invalid: `max_steps` must be a non-negative integer or -1"),
+    (["trainer.max_epochs=true"], "trainer.max_epochs=True is invalid: use a whole number, -1 for no limit, or null"),
+    (["trainer.precision=bf17"], "trainer.precision='bf17' is invalid: use one of 64, 32, 16, transformer-engine,"),
+    (["trainer.deterministic=maybe"], "trainer.deterministic='maybe' is invalid: use one of warn, true, false or null"),
+    (["trainer.accelerator=xpu"], "trainer.accelerator='xpu' is invalid: You selected an invalid accelerator name: `accelerator='xpu'`"),
+    (["trainer.strategy=nope"], "trainer.strategy='nope' is invalid: You selected an invalid strategy name"),
+    (["trainer.devices=x"], "trainer.devices='x' is invalid: `devices` selected with `CPUAccelerator` should be an int > 0: use a whole number"),
+    (["trainer.max_time=abc"], "trainer.max_time='abc' is invalid: `Timer(duration='abc')` is not a valid duration"),  # Lightning's message names no key
+    (["trainer.gradient_clip_algorithm=l3"], "trainer.gradient_clip_algorithm='l3' is invalid: `gradient_clip_algorithm` l3 is invalid"),
+    (["trainer.limit_val_batches=1.5"], "trainer.limit_val_batches=1.5 is invalid: You have passed invalid value 1.5"),
+    # databases: one connection try, its failure named (test_server.py: a refused login, no such database)
+    (["tracking.uri=postgresql://user:secret@127.0.0.1:1/db"], "tracking.uri=postgresql://user:***@127.0.0.1:1/db is unreachable (connection failed"),
+    (["tracking.uri=postgresql+nosuchdriver://user@127.0.0.1/db"], "tracking.uri=postgresql+nosuchdriver://user@127.0.0.1/db: its driver is not installed"),
+    (["tracking.uri=foo://x"], "tracking.uri=foo://x has a scheme MLflow does not store runs in (foo://): use sqlite:///mlflow.db"),
 ]
 
 
@@ -159,6 +176,13 @@ def test_bad_input_names_the_key_and_the_fix(workdir, make_cfg, monkeypatch, ove
     line = str(error.value)
     assert line.startswith(message) and "\n" not in line and ": " in line, line  # <key>=<value> ...: <fix>
     assert list(workdir.iterdir()) == []  # nothing half-written: no mlflow.db, no checkpoints, no data
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has the GPU that the message says is missing")
+def test_a_gpu_run_without_a_gpu_says_so_before_anything_runs(workdir, make_cfg):
+    with pytest.raises(ConfigError, match=r"^trainer.accelerator=gpu needs a CUDA GPU, and torch sees none here: use trainer.accelerator=cpu"):
+        prepare(make_cfg(["trainer.accelerator=gpu"]))
+    assert list(workdir.iterdir()) == []
 
 
 def test_unreachable_server_answers_within_30_s(make_cfg):
@@ -179,6 +203,8 @@ def test_unreachable_server_answers_within_30_s(make_cfg):
         (["force=maybe"], "error: force='maybe' is invalid: use force=true"),
         (["reuse=maybe"], "error: reuse='maybe' is unknown: use reuse=same_code (skip to or resume only a run of this code_version) or reuse=any_code"),
         (["+model.nonexistent=1"], "error: model.nonexistent=1 is not a setting of models.afa_prednet.AFAPredNet: use a key of its conf/model/ file"),
+        (["trainer.max_steps=abc"], "error: trainer.max_steps='abc' is invalid: use a whole number, or -1 for no limit"),
+        (["tracking.uri=postgresql://user@127.0.0.1:1/db"], "error: tracking.uri=postgresql://user@127.0.0.1:1/db is unreachable (connection failed: "),
     ],
 )
 def test_bad_input_on_the_command_line(workdir, args, line):

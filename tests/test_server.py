@@ -10,16 +10,18 @@ reason, unless BENCH_REQUIRE_SERVICES=1 (set by .ci/run): then they fail.
 
 from __future__ import annotations
 
+import re
 import shutil
 import time
 from pathlib import Path
 
 import pytest
+import sqlalchemy
 
-from bench.app import config_dir
+from bench.app import config_dir, prepare
 from bench.errors import ConfigError
 from bench.tracking import check_uri
-from conftest import JOB_QUICK, SECRET, free_port, rest, run_cli, sweep_on_server
+from conftest import JOB_QUICK, PG_PASSWORD, SECRET, free_port, rest, run_cli, sweep_on_server
 
 @pytest.fixture(scope="module")
 def server_sweep(server, tmp_path_factory):
@@ -51,6 +53,31 @@ def test_credentials_in_the_uri_stay_out_of_messages(server):
     with pytest.raises(ConfigError) as error:
         check_uri(f"http://alice:{SECRET}@127.0.0.1:{free_port()}")
     assert SECRET not in str(error.value)
+
+
+@pytest.mark.parametrize(
+    "login, database, line",
+    [
+        ("alice:wrong", "mlflow", r"the server refused the login \(.*password authentication failed for user \"alice\".*\): check the user and password"),
+        ("nobody", "mlflow", r"the server refused the login \(.*role \"nobody\" does not exist.*\): check the user and password"),
+        (f"alice:{PG_PASSWORD}", "nosuchdb", r"the server has no database nosuchdb \(.*\): create it \(createdb -h 127.0.0.1 -p \d+ nosuchdb\)"),
+    ],
+    ids=["wrong password", "unknown role", "no such database"],
+)
+def test_a_database_that_refuses_says_why_in_one_line(postgres, workdir, make_cfg, login, database, line):
+    """A refused login and a missing database: one line naming the URI (password hidden) and the fix,
+    quickly, with nothing written; the right login to a database that exists passes."""
+    url = sqlalchemy.engine.make_url(postgres)
+    host = f"{url.host}:{url.port}"
+    check_uri(f"postgresql://alice:{PG_PASSWORD}@{host}/mlflow")
+    started = time.monotonic()
+    with pytest.raises(ConfigError) as error:
+        prepare(make_cfg([f"tracking.uri=postgresql://{login}@{host}/{database}"]))
+    message = str(error.value)
+    assert re.search(line, message) and "\n" not in message and PG_PASSWORD not in message and "wrong" not in message, message
+    assert message.startswith(f"tracking.uri=postgresql://{login.split(':')[0]}{':***' if ':' in login else ''}@{host}/{database}")
+    assert time.monotonic() - started < 30
+    assert list(workdir.iterdir()) == []
 
 
 def test_committed_tracking_configs_hold_no_credentials():

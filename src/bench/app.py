@@ -21,7 +21,7 @@ from mlflow.entities import Param, RunTag
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench import figures, lineage, sweep, trainer_args  # noqa: F401 (trainer_args registers the trainer/lightning config)
+from bench import figures, lineage, sweep, trainer_args  # trainer_args also registers the trainer/lightning config
 from bench.callbacks import EpochLines, PlateauStopping, TrainThroughput, ValidateAtMaxSteps, stopping_reason
 from bench.components import build, set_up
 from bench.errors import ConfigError
@@ -116,11 +116,13 @@ def run_name(tags: dict[str, str]) -> str:
 def prepare(cfg: DictConfig):
     """(datamodule set up, model), or ConfigError naming the key of the first bad setting.
 
-    Every check comes before anything is written: the tracking URI, then each component's own
+    Every check comes before anything is written: the tracking URI (a database gets one connection
+    try), the trainer.* values (against Lightning's signature and its own checks), then each component's own
     checks when it is constructed (src/models, src/data raise their SettingError naming the key), then
     the settings that involve several (check_settings); only then the data is generated (or read
     from its cache), and MLflow is not touched at all."""
     check_uri(cfg.tracking.uri)
+    trainer_args.check(cfg.trainer)
     if cfg.eval.closed_loop not in CLOSED_LOOP_MODES:  # before the model, which would name its copy model.closed_loop
         raise ConfigError(f"eval.closed_loop={cfg.eval.closed_loop!r} is unknown: use one of {', '.join(CLOSED_LOOP_MODES)}")
     datamodule = build("data", cfg.data)

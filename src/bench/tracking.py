@@ -24,6 +24,8 @@ from lightning.pytorch.loggers import MLFlowLogger
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig, OmegaConf
+import sqlalchemy
+from mlflow.store.db.db_types import DATABASE_ENGINES
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
@@ -37,6 +39,15 @@ LOCKED = ("database is locked", "database table is locked")
 # A parallel writer inserted the same row first (two jobs of a sweep logging one dataset input:
 # MLflow's get-or-create is not atomic); SQLite's and PostgreSQL's words. A retry finds the row.
 LOST_RACE = ("UNIQUE constraint failed", "duplicate key value violates unique constraint")
+# The stores MLflow opens besides its databases (DATABASE_ENGINES, each with an optional +driver).
+OTHER_SCHEMES = ("http", "https", "file", "databricks", "databricks-uc", "uc")
+# How long a database check waits for a server before calling it unreachable (MLflow itself retries
+# for about 2 minutes); each driver names the setting its own way.
+CONNECT_SECONDS = 10
+CONNECT_ARGS = {"postgresql": {"connect_timeout": CONNECT_SECONDS}, "mysql": {"connect_timeout": CONNECT_SECONDS}, "mssql": {"timeout": CONNECT_SECONDS}}
+# The servers' words (PostgreSQL's, MySQL's) for a login they refuse and for a database they lack.
+REFUSED_LOGIN = ("password authentication failed", "no password supplied", "role \"", "Access denied for user")
+NO_DATABASE = ("database \"", "Unknown database")
 
 
 @event.listens_for(Engine, "connect")
@@ -58,7 +69,15 @@ UNHASHED_KEYS = (
 
 def check_uri(uri: str) -> None:
     """Refuse a URI that cannot work, fast and with the fix, before anything is trained."""
-    if uri.startswith(("http://", "https://")):
+    scheme = uri.partition("://")[0].partition("+")[0] if "://" in uri else ""
+    if scheme and scheme not in DATABASE_ENGINES and scheme not in OTHER_SCHEMES:
+        raise ConfigError(
+            f"tracking.uri={redact(uri)} has a scheme MLflow does not store runs in ({scheme}://): use sqlite:///mlflow.db, "
+            "http://HOST:PORT (an MLflow server) or a database such as postgresql+psycopg://USER@HOST:PORT/DB"
+        )
+    if scheme in DATABASE_ENGINES and scheme != "sqlite":
+        check_database(uri)
+    elif uri.startswith(("http://", "https://")):
         try:  # without user:password@, which urllib cannot parse and which must not be shown
             urllib.request.urlopen(redact(uri).rstrip("/") + "/health", timeout=5).close()
         except (urllib.error.URLError, OSError) as error:
@@ -76,6 +95,37 @@ def check_uri(uri: str) -> None:
                 f"tracking.uri={uri} is MLflow's retired file store: use tracking.uri=sqlite:///mlflow.db "
                 "(or set MLFLOW_ALLOW_FILE_STORE=true to keep using it)"
             )
+
+
+def check_database(uri: str) -> None:
+    """Connect once, within CONNECT_SECONDS, and name what failed: the driver, the server, the login
+    or the database (MLflow would retry for 2 minutes and end in SQLAlchemy's traceback)."""
+    shown = redact(uri)
+    try:
+        url = sqlalchemy.engine.make_url(uri)
+        shown = url.render_as_string(hide_password=True)  # the user stays: which login failed
+        engine = sqlalchemy.create_engine(url, connect_args=CONNECT_ARGS.get(url.get_backend_name(), {}))
+    except (sqlalchemy.exc.ArgumentError, sqlalchemy.exc.NoSuchModuleError, ImportError) as error:
+        name = getattr(error, "name", None) or str(error).splitlines()[0]
+        raise ConfigError(
+            f"tracking.uri={shown}: its driver is not installed ({name}): install it, or name an installed one, "
+            "e.g. postgresql+psycopg://USER@HOST:PORT/DB (pip install -e '.[server]')"
+        ) from None
+    try:
+        engine.connect().close()
+    except sqlalchemy.exc.DBAPIError as error:
+        cause = " ".join(str(error.orig).split())
+        cause = cause.replace(url.password, "***") if url.password else cause
+        if any(words in cause for words in REFUSED_LOGIN):
+            fix = "check the user and password in the URI (a password may also come from ~/.pgpass or PGPASSWORD)"
+            raise ConfigError(f"tracking.uri={shown}: the server refused the login ({cause}): {fix}") from None
+        if any(words in cause for words in NO_DATABASE):
+            fix = f"create it (createdb -h {url.host} -p {url.port} {url.database}) or name one that exists"
+            raise ConfigError(f"tracking.uri={shown}: the server has no database {url.database} ({cause}): {fix}") from None
+        fix = "start the database server, check its host and port, or use tracking.uri=sqlite:///mlflow.db"
+        raise ConfigError(f"tracking.uri={shown} is unreachable ({cause}): {fix}") from None
+    finally:
+        engine.dispose()
 
 
 def ui_command(uri: str) -> str:
