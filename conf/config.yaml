@@ -1,5 +1,5 @@
 # bench: `python -m bench model=afa data=minimal`. Groups are overridden by name (model=prednet),
-# keys by path (model.num_gu=4, trainer.max_epochs=5). SPEC.md lists every key.
+# keys by path (model.num_gu=4, trainer.max_epochs=5). docs/contract.md lists every key.
 defaults:
   - data: minimal
   - model: afa

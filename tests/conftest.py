@@ -3,10 +3,12 @@ services several test files use (a throwaway PostgreSQL cluster and `mlflow serv
 
 from __future__ import annotations
 
+import collections
 import glob
 import json
 import multiprocessing
 import os
+import re
 import shutil
 import signal
 import socket
@@ -118,10 +120,35 @@ REQUIRED = os.environ.get("BENCH_REQUIRE_SERVICES") == "1"
 SECRET = "s3cret-not-for-params"
 
 
-def unavailable(reason: str):
+def unavailable(service: str, reason: str):
+    """Skip a test whose service (PostgreSQL, Chromium, SLURM, Ray) this machine lacks, or fail it
+    under BENCH_REQUIRE_SERVICES=1 (.ci/run); the run's last line counts these skips."""
+    message = f"{service} unavailable: {reason}"
     if REQUIRED:
-        pytest.fail(f"BENCH_REQUIRE_SERVICES=1 but {reason}")
-    pytest.skip(reason)
+        pytest.fail(f"BENCH_REQUIRE_SERVICES=1 but {message}")
+    pytest.skip(message)
+
+
+SKIPPED_SERVICE = re.compile(r"^(?:Skipped: )?(\w+) unavailable: ")
+
+
+def pytest_unconfigure(config):
+    """`make test` runs CI's suite: where a service was missing, its last line (after pytest's
+    count) says how many tests that skipped and how to install what CI has."""
+    terminalreporter = config.pluginmanager.get_plugin("terminalreporter")
+    if terminalreporter is None:
+        return
+    wanting = collections.Counter()
+    for report in terminalreporter.stats.get("skipped", []):
+        match = SKIPPED_SERVICE.match(report.longrepr[2] if isinstance(report.longrepr, tuple) else "")
+        if match:
+            wanting[match.group(1)] += 1
+    if wanting:
+        counts = ", ".join(f"{service} ({n})" for service, n in wanting.most_common())
+        terminalreporter.write_line(
+            f"{sum(wanting.values())} tests skipped for want of {counts}: `sudo bash .ci/services.sh` installs them from Debian "
+            "as CI does (.ci/run), and BENCH_REQUIRE_SERVICES=1 makes such skips failures", yellow=True, bold=True
+        )
 
 
 def postgres_bin() -> Path | None:
@@ -189,11 +216,11 @@ def postgres():
     PostgreSQL refuses to run as root; as root it runs as BENCH_PG_USER (default `nobody`)."""
     folder_bin = postgres_bin()
     if folder_bin is None:
-        unavailable("PostgreSQL is not installed (no initdb/pg_ctl on PATH or in /usr/lib/postgresql/*/bin): apt-get install -y postgresql, or run .ci/services.sh")
+        unavailable("PostgreSQL", "PostgreSQL is not installed (no initdb/pg_ctl on PATH or in /usr/lib/postgresql/*/bin): apt-get install -y postgresql, or run .ci/services.sh")
     try:
         import psycopg
     except ImportError:
-        unavailable("psycopg is not installed: pip install -e '.[server]'")
+        unavailable("PostgreSQL", "psycopg is not installed: pip install -e '.[server]'")
     folder = Path(tempfile.mkdtemp(prefix="bench-pg-"))
     as_user: list[str] = []
     if os.geteuid() == 0:
@@ -213,7 +240,7 @@ def postgres():
         pg(str(folder_bin / "pg_ctl"), "-D", str(data), "-o", options, "-l", str(folder / "postgres.log"), "-w", "-t", "60", "start")
     except subprocess.CalledProcessError as error:
         shutil.rmtree(folder, ignore_errors=True)
-        unavailable(f"PostgreSQL would not start: {error.stderr.strip()[-500:]}")
+        unavailable("PostgreSQL", f"PostgreSQL would not start: {error.stderr.strip()[-500:]}")
     try:
         with psycopg.connect(f"postgresql://bench@127.0.0.1:{port}/postgres", autocommit=True) as connection:
             connection.execute("CREATE DATABASE mlflow")

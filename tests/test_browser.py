@@ -32,11 +32,11 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 def browser():
     executable = os.environ.get("BENCH_CHROMIUM", "/usr/bin/chromium")
     if not Path(executable).is_file():
-        unavailable(f"Chromium is not installed at {executable}: apt-get install -y chromium, or run .ci/services.sh")
+        unavailable("Chromium", f"Chromium is not installed at {executable}: apt-get install -y chromium, or run .ci/services.sh")
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
-        unavailable("playwright is not installed: pip install -e '.[test]'")
+        unavailable("Chromium", "playwright is not installed: pip install -e '.[test]'")
     with sync_playwright() as playwright:
         chromium = playwright.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
         yield chromium

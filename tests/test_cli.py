@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import functools
 import json
+import re
+import subprocess
+import sys
 import time
 
 import mlflow
@@ -98,6 +101,21 @@ def test_trainer_arguments_need_no_plus_and_max_steps_ends_with_a_validation(wor
     assert run.data.tags["evaluated_checkpoint"].startswith("best.ckpt (step 3, val/loss ")
     metrics = run.data.metrics
     assert 0 < metrics["test/mse"] < 1 and 0 < metrics["test/ssim"] <= 1 and metrics["baseline/copylast_mse"] > 0
+
+
+HARNESS_LINE = re.compile(r"^(\[[^]]+\]\[bench\]\[\w+\] - |results: |  \S+ +\S+$|view it: )")
+
+
+def test_a_default_run_prints_the_harness_lines_only(workdir):
+    """Lightning's accelerator lines and tips, its srun hint, torch's LeafSpec deprecation and
+    MLflow's table-creation and pickle notes are silenced one by one (bench.quiet); what is left is
+    the harness's own lines, and at most one other. A fresh interpreter, as `make run` starts."""
+    command = [sys.executable, "-m", "bench", "trainer.max_steps=2", "data.num_sequences.test=32"]
+    result = subprocess.run(command, cwd=workdir, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    others = [line for line in (result.stdout + result.stderr).splitlines() if line.strip() and not HARNESS_LINE.match(line)]
+    assert len(others) <= 1, "\n".join(others)
+    assert "view it: mlflow ui" in result.stdout and " - training ended at step 2 (budget)" in result.stdout
 
 
 def test_piped_output_gets_a_line_per_epoch_not_a_bar(workdir):

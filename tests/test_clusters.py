@@ -105,9 +105,9 @@ def slurm():
     """A one-node SLURM cluster with accounting: the environment its commands need (SLURM_CONF)."""
     missing = [name for name in SLURM_BINARIES if shutil.which(name, path=SEARCH) is None]
     if missing:
-        unavailable(f"SLURM is not installed (no {', '.join(missing)}): apt-get install -y munge slurmctld slurmd slurm-client slurmdbd mariadb-server, or run .ci/services.sh")
+        unavailable("SLURM", f"SLURM is not installed (no {', '.join(missing)}): apt-get install -y munge slurmctld slurmd slurm-client slurmdbd mariadb-server, or run .ci/services.sh")
     if os.geteuid() != 0:
-        unavailable("a SLURM cluster needs root: slurmd starts each job as its user")
+        unavailable("SLURM", "a SLURM cluster needs root: slurmd starts each job as its user")
     folder = Path(tempfile.mkdtemp(prefix="bench-slurm-"))
     folder.chmod(0o755)  # munged wants its socket's folder searchable by all (jobs talk to it)
     for sub in ("state", "spool", "db"):
@@ -200,7 +200,7 @@ def ray_head(tmp_path_factory):
     """`ray start --head` on loopback with a token (Ray 2.5x asks for one): the environment a driver needs."""
     ray = shutil.which("ray", path=str(Path(sys.executable).parent)) or shutil.which("ray")
     if ray is None:
-        unavailable("Ray is not installed: pip install -e '.[test]' (or '.[ray]')")
+        unavailable("Ray", "Ray is not installed: pip install -e '.[test]' (or '.[ray]')")
     folder = Path(tempfile.mkdtemp(prefix="bench-ray-"))  # short: Ray's socket paths must fit in 107 bytes
     port = free_port()
     env = {"RAY_ADDRESS": f"127.0.0.1:{port}", "RAY_AUTH_TOKEN": secrets.token_hex(16)}

@@ -21,7 +21,7 @@ from mlflow.entities import Param, RunTag
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench import figures, lineage, sweep, trainer_args  # trainer_args also registers the trainer/lightning config
+from bench import figures, lineage, quiet, sweep, trainer_args  # trainer_args also registers the trainer/lightning config
 from bench.callbacks import EpochLines, PlateauStopping, TrainThroughput, ValidateAtMaxSteps, stopping_reason
 from bench.components import build, set_up
 from bench.errors import ConfigError
@@ -288,7 +288,7 @@ def evaluated_checkpoint(checkpoint: ModelCheckpoint, trainer: L.Trainer) -> str
 
 
 def stopping_tags(checkpoint: ModelCheckpoint, trainer: L.Trainer, plateau: PlateauStopping | None) -> dict[str, str]:
-    """How training ended (SPEC): best_step, stopped_step, stopping_reason and converged."""
+    """How training ended (docs/contract.md): best_step, stopped_step, stopping_reason and converged."""
     reason = stopping_reason(trainer, plateau)
     return {
         "best_step": str(best_step(checkpoint, trainer)), "stopped_step": str(trainer.global_step),
@@ -362,6 +362,7 @@ def sweep_job(cfg: DictConfig) -> float | None:
 @sweep.accept_presets(config_dir())
 @hydra.main(version_base="1.3", config_path=config_dir(), config_name="config")
 def main(cfg: DictConfig) -> float | None:
+    quiet.install()
     if sweep.in_multirun():
         return sweep_job(cfg)
     try:

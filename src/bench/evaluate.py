@@ -24,7 +24,7 @@ import yaml
 from mlflow.exceptions import MlflowException
 from omegaconf import OmegaConf
 
-from bench import lineage
+from bench import lineage, quiet
 from bench.app import check_settings, log_artifacts, print_results, test
 from bench.components import build, set_up
 from bench.errors import ConfigError
@@ -98,6 +98,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="data.* and eval.* settings to evaluate under")
     parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"), help="the tracking store holding the run")
     args = parser.parse_args(argv)
+    quiet.install()
     try:
         evaluate(args.run_id, args.overrides, args.tracking_uri)
     except ConfigError as error:

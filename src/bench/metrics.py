@@ -1,4 +1,4 @@
-"""Evaluation metrics, per SPEC: per-pixel means over t >= 1, every model scored on the same batches.
+"""Evaluation metrics, per docs/contract.md: per-pixel means over t >= 1, every model scored on the same batches.
 
 `StepErrors` accumulates squared and absolute error per time step so that one pass gives both the
 mean and the per-step curve. PSNR is computed from the pooled MSE (10 log10(1 / mse), data range

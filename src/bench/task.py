@@ -1,7 +1,7 @@
 """The one LightningModule that trains and evaluates every model.
 
 A model is any nn.Module with `forward(frames, actions, extrap_start=None) -> predictions`
-(SPEC's shapes). If it also has `loss(frames, actions, extrap_start=None) -> (loss, predictions)`,
+(docs/contract.md's shapes). If it also has `loss(frames, actions, extrap_start=None) -> (loss, predictions)`,
 that is its training objective (PredNet's weighted error units); otherwise the objective is the
 pixel MSE over t >= 1.
 

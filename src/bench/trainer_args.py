@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import functools
 import inspect
-import logging
 import pathlib
 import types
 import typing
@@ -126,16 +125,12 @@ def check(node: DictConfig) -> None:
 
 def refusal(settings: dict) -> str | None:
     """The first line of Lightning's error for a Trainer of these arguments, or None if it builds."""
-    quiet = logging.getLogger("lightning.pytorch.utilities.rank_zero")  # "GPU available: ..." belongs to the real Trainer
-    level, quiet.level = quiet.level, logging.WARNING
     try:
         with warnings.catch_warnings():  # its warnings about a setting come once, from the real Trainer
             warnings.simplefilter("ignore")
             L.Trainer(**{**settings, "logger": False, "callbacks": []})
     except (ValueError, TypeError, MisconfigurationException) as error:
         return str(error).strip().splitlines()[0]
-    finally:
-        quiet.level = level
     return None
 
 

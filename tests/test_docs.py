@@ -1,0 +1,76 @@
+"""The documents a user reads hold up: every relative link and file path in the README and docs/
+resolves, and docs/contract.md names every key the configs compose."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from bench.app import config_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCUMENTS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+# A path in backticks under one of the repository's own folders, e.g. `conf/trainer/default.yaml`
+# (not a placeholder such as `reports/<sweep_id>/` or `reports/perf/NAME.json`, nor a glob).
+PATH = re.compile(r"`((?:conf|src|tests|docs|reports|\.ci)/[\w./-]*)`")
+
+
+def anchors(document: Path) -> set[str]:
+    """GitHub's anchors of a Markdown file's headings: lower case, punctuation dropped, spaces to -."""
+    headings = re.findall(r"^#+ (.+)$", document.read_text(), flags=re.M)
+    return {re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-") for heading in headings}
+
+
+@pytest.mark.parametrize("document", DOCUMENTS, ids=lambda path: str(path.relative_to(ROOT)))
+def test_every_relative_link_and_path_resolves(document):
+    broken = []
+    text = document.read_text()
+    for target in LINK.findall(text):
+        if re.match(r"^[a-z]+://|^mailto:", target):
+            continue
+        file, _, anchor = target.partition("#")
+        path = (document.parent / file).resolve() if file else document
+        if not path.exists():
+            broken.append(f"link {target}: no {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}")
+        elif anchor and path.suffix == ".md" and anchor not in anchors(path):
+            broken.append(f"link {target}: {path.name} has no heading #{anchor}")
+    for reference in PATH.findall(text):
+        if not re.search(r"[A-Z]{2,}", reference) and not (ROOT / reference).exists():  # NAME, ID: a placeholder
+            broken.append(f"path `{reference}` does not exist")
+    assert not broken, "\n".join(broken)
+
+
+def composed_keys() -> set[str]:
+    """Every leaf key of the config, for each model and world (trainer.* comes from Lightning)."""
+    keys: set[str] = set()
+
+    def leaves(node, prefix: str = "") -> None:
+        for key, value in node.items():
+            if not str(key).startswith("_"):
+                (leaves(value, f"{prefix}{key}.") if OmegaConf.is_dict(value) else keys.add(f"{prefix}{key}"))
+
+    groups = {group: sorted(path.stem for path in (Path(config_dir()) / group).glob("*.yaml")) for group in ("model", "data")}
+    for model in groups["model"]:
+        for data in groups["data"]:
+            with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+                leaves(compose(config_name="config", overrides=[f"model={model}", f"data={data}"]))
+    return keys
+
+
+def test_the_contract_names_every_config_key():
+    """A key is named in backticks, itself or a prefix of it (`data.num_sequences` names
+    data.num_sequences.train), or by its group's wildcard (`trainer.*`)."""
+    named = set(re.findall(r"`([\w.*]+)`", (ROOT / "docs" / "contract.md").read_text()))
+
+    def covered(key: str) -> bool:
+        parts = key.split(".")
+        prefixes = {".".join(parts[:n]) for n in range(min(2, len(parts)), len(parts) + 1)}  # `data` alone names no key
+        return bool(prefixes & named) or f"{parts[0]}.*" in named
+
+    missing = sorted(key for key in composed_keys() if not covered(key))
+    assert not missing, f"docs/contract.md does not name: {', '.join(missing)}"
