@@ -5,6 +5,7 @@ sweeps and gets its row in the report like the models that ship."""
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -58,4 +59,4 @@ def test_a_model_from_a_folder_outside_the_package_trains_and_gets_its_report_ro
     assert set(runs["model"]) == {"nextframe", "copylast"}, runs
     mine = runs[runs["model"] == "nextframe"].iloc[0]
     assert mine["params"] > 0 and 0 < mine["test/mse"] < 1 and mine["baseline/copylast_mse"] > 0
-    assert "| nextframe |" in (report / "report.md").read_text()
+    assert re.search(r"^\| nextframe +\|", (report / "report.md").read_text(), flags=re.M)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import logging
 import os
 import sys
@@ -15,11 +14,12 @@ import hydra
 import lightning as L
 import torch
 from hydra.core.hydra_config import HydraConfig
+from filelock import FileLock, Timeout
 from hydra.utils import instantiate
+from lightning.fabric.utilities.throughput import measure_flops
 from lightning.pytorch.callbacks import ModelCheckpoint
 from mlflow.entities import Param, RunTag
 from omegaconf import DictConfig, OmegaConf
-from torch.utils.flop_counter import FlopCounterMode
 
 from bench import figures, lineage, quiet, sweep, trainer_args  # trainer_args also registers the trainer/lightning config
 from bench.callbacks import EpochLines, PlateauStopping, TrainThroughput, ValidateAtMaxSteps, stopping_reason
@@ -92,11 +92,9 @@ def check_settings(cfg: DictConfig, datamodule, model) -> None:
 
 @torch.no_grad()
 def flops_per_frame(model, batch: dict) -> float:
+    """Lightning's measure_flops (torch's FlopCounterMode) of one forward pass, per frame."""
     frames, actions = batch["frames"], batch["actions"]
-    counter = FlopCounterMode(display=False)
-    with counter:
-        model(frames, actions)
-    return counter.get_total_flops() / (frames.shape[0] * frames.shape[1])
+    return measure_flops(model, lambda: model(frames, actions)) / (frames.shape[0] * frames.shape[1])
 
 
 def choice(group: str) -> str:
@@ -139,13 +137,16 @@ def config_lock(checkpoints: Path):
     finds the first's run FINISHED and skips it. The kernel drops the lock when its holder dies
     (kill -9), so a RUNNING run whose lock is free was killed, and is resumed."""
     checkpoints.parent.mkdir(parents=True, exist_ok=True)
-    with open(checkpoints.parent / f"{checkpoints.name}.lock", "a") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            log.info("config_hash %s is running in another process; waiting for it", checkpoints.name)
-            fcntl.flock(handle, fcntl.LOCK_EX)
+    lock = FileLock(checkpoints.parent / f"{checkpoints.name}.lock", fallback_to_soft=False, preserve_lock_file=True)  # flock(2): no soft lock a dead process would keep
+    try:
+        lock.acquire(blocking=False)
+    except Timeout:
+        log.info("config_hash %s is running in another process; waiting for it", checkpoints.name)
+        lock.acquire()
+    try:
         yield
+    finally:
+        lock.release()
 
 
 def train(cfg: DictConfig) -> dict[str, float]:

@@ -20,7 +20,6 @@ import sys
 
 import mlflow
 import mlflow.pytorch
-import yaml
 from mlflow.exceptions import MlflowException
 from omegaconf import OmegaConf
 
@@ -37,14 +36,15 @@ OVERRIDABLE = ("data.", "eval.")
 
 
 def apply_overrides(cfg, overrides: list[str]) -> None:
-    """KEY=VALUE (YAML values) onto the trained run's config, for existing data./eval. keys only."""
+    """KEY=VALUE onto the trained run's config (OmegaConf's dotlist: YAML values), for existing
+    data./eval. keys only."""
     for override in overrides:
-        key, equals, value = override.partition("=")
+        key, equals, _ = override.partition("=")
         if not equals or not key.startswith(OVERRIDABLE):
             raise ConfigError(f"{override!r}: only KEY=VALUE overrides of data.* and eval.* keys apply to a trained model (its weights are fixed)")
         if OmegaConf.select(cfg, key, default=KeyError) is KeyError:
             raise ConfigError(f"{key} is not a key of the trained run's config: check the spelling against its config.yaml artifact")
-        OmegaConf.update(cfg, key, yaml.safe_load(value), merge=False)
+    cfg.merge_with_dotlist(list(overrides))
 
 
 def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:

@@ -34,9 +34,9 @@ def to_markdown(blocks: list) -> str:
 
 
 def markdown_table(frame: pd.DataFrame) -> str:
+    """pandas' to_markdown (tabulate's pipe table), every cell as the text it already is."""
     cells = frame.astype(str).map(lambda text: text.replace("|", "\\|"))
-    lines = ["| " + " | ".join(map(str, frame.columns)) + " |", "|" + " --- |" * len(frame.columns)]
-    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in cells.itertuples(index=False)])
+    return cells.to_markdown(index=False, disable_numparse=True)
 
 
 def inline(text: str) -> str:
@@ -47,9 +47,9 @@ def inline(text: str) -> str:
 
 
 def html_table(frame: pd.DataFrame) -> str:
-    head = "".join(f"<th>{inline(column)}</th>" for column in frame.columns)
-    body = "".join("<tr>" + "".join(f"<td>{inline(value)}</td>" for value in row) + "</tr>" for row in frame.astype(str).itertuples(index=False))
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+    """pandas' to_html of the cells and headers already turned into HTML (inline)."""
+    cells = frame.astype(str).map(inline).rename(columns=inline)
+    return cells.to_html(index=False, escape=False, border=0)
 
 
 STYLE = (

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import functools
 import hashlib
 import json
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import mlflow
 import pandas as pd
+from filelock import FileLock
 from lightning.pytorch.loggers import MLFlowLogger
 from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
@@ -206,12 +206,8 @@ def sqlite_init_lock(uri: str):
         return
     path = Path(uri[len("sqlite:///") :].split("?")[0]).expanduser().resolve()
     name = hashlib.sha256(str(path).encode()).hexdigest()[:16]
-    with open(Path(tempfile.gettempdir()) / f"bench-mlflow-{name}.lock", "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    with FileLock(Path(tempfile.gettempdir()) / f"bench-mlflow-{name}.lock", fallback_to_soft=False, preserve_lock_file=True):
+        yield
 
 
 # MLflow 3's UI opens an experiment by its kind; untagged, it guesses and may land on the GenAI
