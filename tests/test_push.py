@@ -12,6 +12,7 @@ from mlflow.tracking import MlflowClient
 from PIL import Image
 
 from data import cache, episodes, push
+from data.datamodule import split_seed
 from data.push import PushDataModule
 from conftest import assert_same, run_cli
 
@@ -267,3 +268,23 @@ def test_a_run_on_the_push_world_logs_the_contact_error_and_colour_strips(workdi
     assert "in place of the recorded real-robot video" in run.data.params["deviation.data.1"], "the world declares what it stands in for"
     strip = np.asarray(Image.open(client.download_artifacts(run.info.run_id, "frames/predictions.png", str(workdir))).convert("RGB"))
     assert np.abs(strip[..., 0].astype(int) - strip[..., 2]).max() > 100, "frames drawn in colour"
+
+
+def test_no_object_leaves_the_tray():
+    """The servos are force-limited (push.JOINT_FORCE): a push that pins an object against the rim
+    stalls instead of squeezing it over. Physics only (no frames), the first 40 training episodes of
+    seed 0 as run_episode steps them; with the old 200 N m, 10 of them lost an object."""
+    settings = PushDataModule(cache_dir="unused").episode_settings()
+    lost = []
+    for index in range(40):
+        scene_rng, policy_rng, _ = (np.random.default_rng(s) for s in np.random.SeedSequence([split_seed(0, "train"), index]).spawn(3))
+        things, positions, yaws, tip = push.place(settings.objects, scene_rng)
+        policy = push.Pusher(things, settings.noise_std, settings.noise_corr, settings.switch_prob, policy_rng)
+        with push.Simulator(8, 8, 1) as sim:
+            sim.reset(things, positions, yaws, tip)
+            for _ in range(settings.length):
+                sim.step(policy(sim.tip(), sim.positions()))
+                if np.abs(sim.positions()).max() > push.TRAY:  # an object's centre beyond the rim's inner face
+                    lost.append(index)
+                    break
+    assert lost == []

@@ -25,12 +25,12 @@ The policy pushes: it picks an object and a direction toward a random point of t
 a spot behind the object, then through it for a few steps, and picks again when the push is done,
 now and then at random (`switch_prob`), or when it cannot reach the spot; 30% of its choices are a
 move to a random point instead. AR(1) noise (`noise_std`, `noise_corr`) is added to every command.
-With the defaults 61% of the frames x_t, t >= 1, are pushed ones and 52-55% moved ones (measured
-at seed 0: contact train 61.5%, val 60.9%, test 60.5%; moved 52.2%, 49.0%, 55.4%; the datamodule's
+With the defaults 65-67% of the frames x_t, t >= 1, are pushed ones and 48-52% moved ones (measured
+at seed 0: contact train 64.6%, val 66.9%, test 65.5%; moved 48.0%, 52.4%, 47.8%; the datamodule's
 `contact_share` and `moved_share`): the policy pushes most of the time. The two subsets overlap but
-neither holds the other: 12% of all frames are touches that moved nothing by 3 mm (grazes, an
-object held against the rim or another), and 3% moved an object with no touch (it slides on after
-a push, or another object pushed it on).
+neither holds the other: 18.8% of all frames are touches that moved nothing by 3 mm (grazes, an
+object held against the rim or another, where the force-limited arm stalls), and 2.1% moved an
+object with no touch (it slides on after a push, or another object pushed it on).
 
 Counterfactual frames, as in the line tracer: for the step that ends each window, the state before
 a_{T-2} is saved, the action is replaced by `cf_action` = a_{T-2} turned by +-`cf_angle` degrees
@@ -59,7 +59,12 @@ ASSETS = Path(__file__).parent / "assets"
 DT = 0.1  # s per control step and per frame
 SUBSTEPS = 24  # physics steps of 1/240 s, PyBullet's default
 MAX_STEP = 0.03  # m: an action of 1 moves the tip 3 cm in one step (2.4 pixels at 32 x 32)
-JOINT_FORCE = 200.0  # N m: the servos are not slowed down by what they push
+# N m: a force-limited servo. Enough to push the heaviest object (0.8 kg at friction 0.5: about 4 N
+# at the tip, 0.6 m out), too little to squeeze an object pinned against the rim up and over it: at
+# 200 N m, 26 of seed 0's 132 episodes lost an object over the 3 cm rim, at 20 none. The tip now
+# falls more than 5 mm short of its step's target in 16% of steps (9% at 200): a push against a
+# pinned object stalls, as a real arm's would.
+JOINT_FORCE = 20.0
 POSITION_GAIN = 1.0  # of the servos: the tip keeps up with its waypoints (PyBullet's default 0.1 makes 66% of each step)
 TIP_HEIGHT = 0.01  # m above the table: the pusher's bottom (pusharm.urdf)
 PUSHER_RADIUS = 0.015
@@ -80,8 +85,8 @@ RIM_COLOUR = (0.45, 0.35, 0.28)
 # rendered pixel. Measured over the default episodes of seed 0 (all splits, 7,788 frames x_t, t >= 1):
 # per-step largest displacement is < 0.01 mm (at rest) in 27% of frames, 0.01-3 mm in 20%, 3-50 mm
 # (the tip pushes at 15-30 mm a step) in 50%; frames flagged at 0.1 mm: 65%, 1 mm: 58%, 3 mm: 52%,
-# 5 mm: 48%, 10 mm (0.8 px): 39% (pushed frames: 61%). Left out: objects out of view (about 1 in 4
-# episodes squeezes one over the rim and off the table, where it falls for the rest of it).
+# 5 mm: 48%, 10 mm (0.8 px): 39% (pushed frames: 61%); measured before JOINT_FORCE was limited.
+# Left out: objects out of view (none leaves the tray since then).
 MOVED = 0.003  # m: 0.24 pixels at 32 x 32
 
 # Objects: shapes and colours an episode's seed chooses from, half-sizes and masses it draws.
