@@ -16,18 +16,20 @@ WARNINGS = [
     (r"The `srun` command is available on your system but is not used", UserWarning),  # Lightning, wherever SLURM is installed; hydra/launcher=slurm runs jobs under srun itself
     (r"`isinstance\(treespec, LeafSpec\)` is deprecated", FutureWarning),  # torch 2.13 about Lightning 2.6's own pytree code
 ]
+# Lightning's rank-zero info lines; its logger is named after whichever of lightning /
+# pytorch_lightning was imported last, so each name gets the filter.
+RANK_ZERO_LINES = (
+    "GPU available:", "TPU available:",  # the accelerator is the config's trainer.accelerator, logged with the run
+    "💡 Tip:",  # advertisements for litlogger and litmodels
+    "`Trainer.fit` stopped:",  # the harness says how training ended: "training ended at step N (plateau)"
+    "Restoring states from the checkpoint path", "Loaded model weights from the checkpoint",  # test() reading best.ckpt, named by the harness
+)
 # {logger: the starts of its messages to drop}
 LOG_LINES = {
-    "rank_zero": (  # Lightning's rank-zero info lines (its logger is named after whichever of lightning / pytorch_lightning was imported last)
-        "GPU available:", "TPU available:",  # the accelerator is the config's trainer.accelerator, logged with the run
-        "💡 Tip:",  # advertisements for litlogger and litmodels
-        "`Trainer.fit` stopped:",  # the harness says how training ended: "training ended at step N (plateau)"
-        "Restoring states from the checkpoint path", "Loaded model weights from the checkpoint",  # test() reading best.ckpt, named by the harness
-    ),
+    **dict.fromkeys(("lightning.pytorch.utilities.rank_zero", "pytorch_lightning.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"), RANK_ZERO_LINES),
     "mlflow.store.db.utils": ("Creating initial MLflow database tables", "Updating database tables"),
     "mlflow.pytorch": ("Saving pytorch model by Pickle or CloudPickle",),  # the harness pickles on purpose (README: the logged model)
 }
-RANK_ZERO_LOGGERS = ("lightning.pytorch.utilities.rank_zero", "pytorch_lightning.utilities.rank_zero", "lightning.fabric.utilities.rank_zero")
 
 
 class DropLines(logging.Filter):
@@ -43,7 +45,6 @@ def install() -> None:
     for message, category in WARNINGS:
         warnings.filterwarnings("ignore", message=message, category=category)
     for name, starts in LOG_LINES.items():
-        for logger in RANK_ZERO_LOGGERS if name == "rank_zero" else (name,):
-            target = logging.getLogger(logger)
-            if not any(isinstance(f, DropLines) for f in target.filters):
-                target.addFilter(DropLines(starts))
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, DropLines) for f in logger.filters):
+            logger.addFilter(DropLines(starts))

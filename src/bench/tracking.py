@@ -19,13 +19,13 @@ from pathlib import Path
 
 import mlflow
 import pandas as pd
+import sqlalchemy
 from filelock import FileLock
 from lightning.pytorch.loggers import MLFlowLogger
 from mlflow.entities import Metric, Param
+from mlflow.store.db.db_types import DATABASE_ENGINES
 from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig, OmegaConf
-import sqlalchemy
-from mlflow.store.db.db_types import DATABASE_ENGINES
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
@@ -77,7 +77,7 @@ def check_uri(uri: str) -> None:
         )
     if scheme in DATABASE_ENGINES and scheme != "sqlite":
         check_database(uri)
-    elif uri.startswith(("http://", "https://")):
+    elif scheme in ("http", "https"):
         try:  # without user:password@, which urllib cannot parse and which must not be shown
             urllib.request.urlopen(redact(uri).rstrip("/") + "/health", timeout=5).close()
         except (urllib.error.URLError, OSError) as error:
