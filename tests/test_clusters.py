@@ -195,6 +195,27 @@ def test_slurm_job_killed_at_its_time_limit_then_a_sweep_resumes_it_into_the_ser
           f"sweep {sweep_id} {accounting(slurm, scripts[-1].parent.name)} in {again_s:.0f} s resumed it to FINISHED at step {max(steps)}")
 
 
+def test_slurm_job_of_two_tasks_trains_one_run_across_them(server, slurm, tmp_path):
+    """hydra.launcher.tasks_per_node=2: srun starts the job's two tasks, each runs the harness,
+    and Lightning's SLURM environment joins them into one DDP run (gloo on CPU). Task 1 waits for
+    task 0's plan (bench.ranks) and opens no run: the server holds one job run, trained by 2."""
+    url, _ = server
+    env = {**slurm, "MLFLOW_TRACKING_URI": url, **CREDENTIALS}
+    args = ["-m", "tracking=server", "tracking.experiment=slurm_ddp", "model=afa", "seed=0", "hydra/launcher=slurm", "hydra.launcher.cpus_per_task=1"]
+    args += ["hydra.launcher.mem_gb=2", "hydra.launcher.tasks_per_node=2", "trainer.strategy=ddp", "trainer.devices=2", *ONE_THREAD]
+    result = run_cli(args, tmp_path, timeout=300, env=env)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    (script,) = tmp_path.glob("multirun/*/*/.submitit/*/*_submission.sh")
+    assert "#SBATCH --ntasks-per-node=2" in script.read_text()
+    logs = "".join(path.read_text() for path in script.parent.glob("*_log.*"))  # both tasks' (JOB_TASK_log.out/err)
+    assert "MEMBER: 2/2" in logs  # task 1 joined
+    assert "All distributed processes registered. Starting with 2 processes" in logs and logs.count("results: model=afa") == 1
+    _, (job,) = sweep_on_server(url, result.stdout, expected=1, experiment="slurm_ddp")
+    tags = {tag["key"]: tag["value"] for tag in job["data"]["tags"]}
+    assert job["info"]["status"] == "FINISHED" and tags["train_processes"] == "2"
+    print(f"\nslurm: job {accounting(slurm, script.parent.name)} of 2 tasks trained run {job['info']['run_id']}")
+
+
 @pytest.fixture(scope="module")
 def ray_head(tmp_path_factory):
     """`ray start --head` on loopback with a token (Ray 2.5x asks for one): the environment a driver needs."""

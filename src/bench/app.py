@@ -21,7 +21,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from mlflow.entities import Param, RunTag
 from omegaconf import DictConfig, OmegaConf
 
-from bench import figures, lineage, quiet, sweep, trainer_args  # trainer_args also registers the trainer/lightning config
+from bench import figures, lineage, quiet, ranks, sweep, trainer_args  # trainer_args also registers the trainer/lightning config
 from bench.callbacks import EpochLines, PlateauStopping, TrainThroughput, ValidateAtMaxSteps, stopping_reason
 from bench.components import build, set_up
 from bench.errors import ConfigError
@@ -159,6 +159,8 @@ def train(cfg: DictConfig) -> dict[str, float]:
     datamodule, model = prepare(cfg)
     evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets)
     task = PredictionTask(model, instantiate(cfg.optim), evaluation, cfg.train.extrap_start, cfg.train.extrap_from_epoch)
+    if not ranks.is_leader():
+        return follow(cfg, datamodule, task)
 
     client = RetryingClient(uri)
     experiment_id = ensure_experiment(uri, cfg.tracking.experiment)
@@ -178,6 +180,7 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
         print(retraining_line(previous, tags), flush=True)
         previous = None  # a new run, from scratch
     if previous is not None and previous.info.status == "FINISHED" and not cfg.force:
+        ranks.publish(checkpoints, None, None)  # nothing to train: ranks beside this one exit
         sweep.reuse(client, previous)
         # threads stay out of config_hash (like the CPU model, they change sums in the 4th digit, not
         # the configuration), but a skip that hides another thread count says so
@@ -204,6 +207,7 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
         resume = None
         run_id = client.create_run(experiment_id, run_name=run_name(tags), tags=tags).info.run_id
         log.info("MLflow run %s (experiment %s)", run_id, cfg.tracking.experiment)
+    ranks.publish(checkpoints, run_id, resume)
     try:
         scalars = fit_and_evaluate(cfg, datamodule, task, client, run_id, checkpoints, resume)
     except KeyboardInterrupt:
@@ -228,6 +232,37 @@ def retraining_line(previous, tags: dict[str, str]) -> str:
     )
 
 
+def follow(cfg: DictConfig, datamodule, task: PredictionTask) -> dict[str, float]:
+    """A rank beside rank zero (bench.ranks): trains along from rank zero's plan and logs nothing;
+    rank zero alone evaluates and logs the run."""
+    checkpoints = Path(cfg.checkpoint_dir) / config_hash(cfg)
+    plan = ranks.await_plan(checkpoints)
+    if plan["run_id"] is not None:
+        fit(cfg, datamodule, task, checkpoints, Path(plan["resume"]) if plan["resume"] else None, logger=False)
+    return {}
+
+
+def fit(cfg, datamodule, task: PredictionTask, checkpoints: Path, resume: Path | None, logger):
+    """Lightning's fit (from `resume` if given) with the harness's callbacks: (trainer, its
+    ModelCheckpoint, its PlateauStopping or None, its TrainThroughput, training seconds)."""
+    throughput = TrainThroughput()
+    # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
+    checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
+    plateau = PlateauStopping(cfg.train.patience, cfg.train.min_delta) if cfg.train.patience is not None else None
+    callbacks = [throughput, checkpoint, ValidateAtMaxSteps(), *([plateau] if plateau else []), *([] if progress_bar(cfg) else [EpochLines()])]
+    trainer = build("trainer", cfg.trainer, logger=logger, callbacks=callbacks, enable_progress_bar=progress_bar(cfg))
+    started = time.perf_counter()
+    if any(p.requires_grad for p in task.model.parameters()):  # copy-last has nothing to train
+        with ranks.launching():
+            trainer.fit(task, datamodule=datamodule, ckpt_path=resume)
+    return trainer, checkpoint, plateau, throughput, time.perf_counter() - started
+
+
+def progress_bar(cfg) -> bool:
+    bar = cfg.trainer.enable_progress_bar
+    return sys.stderr.isatty() if bar is None else bar
+
+
 def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClient, run_id: str, checkpoints: Path, resume: Path | None):
     """Train (from `resume` if given), test, log; returns the scalars."""
     logger = RunLogger(tracking_uri=cfg.tracking.uri, run_id=run_id)
@@ -235,34 +270,35 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
         log_config(client, run_id, cfg)
         log_deviations(client, run_id, task.model, datamodule)
         client.log_inputs(run_id, datasets=lineage.dataset_inputs(choice("data"), OmegaConf.to_container(cfg.data, resolve=True), datamodule))
-    throughput = TrainThroughput()
-    # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
-    checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
-    plateau = PlateauStopping(cfg.train.patience, cfg.train.min_delta) if cfg.train.patience is not None else None
-    bar = cfg.trainer.enable_progress_bar
-    bar = sys.stderr.isatty() if bar is None else bar
-    callbacks = [throughput, checkpoint, ValidateAtMaxSteps(), *([plateau] if plateau else []), *([] if bar else [EpochLines()])]
-    trainer = build("trainer", cfg.trainer, logger=logger, callbacks=callbacks, enable_progress_bar=bar)
-
-    started = time.perf_counter()
+    trainer, checkpoint, plateau, throughput, train_seconds = fit(cfg, datamodule, task, checkpoints, resume, logger)
     trainable = any(p.requires_grad for p in task.model.parameters())
-    if trainable:  # copy-last has nothing to train
-        trainer.fit(task, datamodule=datamodule, ckpt_path=resume)
-    train_seconds = time.perf_counter() - started
     ended = stopping_tags(checkpoint, trainer, plateau) if trainable else {}  # before test(), which reloads best.ckpt's callback states
+    client.set_tag(run_id, "evaluated_checkpoint", evaluated_checkpoint(checkpoint, trainer) if trainable else "none (nothing to train)")
+    processes = trainer.world_size
+    if processes > 1:  # the other ranks have exited: the test split is scored once, whole, here
+        trainer = tester(cfg, logger=logger, callbacks=[checkpoint, *([plateau] if plateau else [])], enable_progress_bar=progress_bar(cfg))  # the fit's stateful callbacks, whose states best.ckpt holds
     task.eval()
     # The checkpoint with the lowest val/loss, as a user of ModelCheckpoint expects, not the last weights.
-    best = trainable and bool(checkpoint.best_model_path)  # none if no validation ran (trainer.limit_val_batches=0)
-    scalars, curves = test(trainer, task, datamodule, ckpt_path="best" if best else None)
-    client.set_tag(run_id, "evaluated_checkpoint", evaluated_checkpoint(checkpoint, trainer) if trainable else "none (nothing to train)")
+    best = checkpoint.best_model_path if trainable else ""  # none if no validation ran (trainer.limit_val_batches=0)
+    scalars, curves = test(trainer, task, datamodule, ckpt_path=best or None)
     if trainable:
-        client.log_batch(run_id, tags=[RunTag(key, value) for key, value in ended.items()])
+        client.log_batch(run_id, tags=[RunTag(key, value) for key, value in (ended | {"train_processes": str(processes)}).items()])
         log.info("training ended at step %s (%s); best.ckpt is step %s", ended["stopped_step"], ended["stopping_reason"], ended["best_step"])
-    scalars.update({"perf/train_seq_per_s": throughput.per_second, "train_time_s": train_seconds})
+    # every rank trains on its own share of each step's batches: the run's rate is the sum over ranks
+    scalars.update({"perf/train_seq_per_s": throughput.per_second * processes, "train_time_s": train_seconds})
     log_results(client, run_id, scalars, curves)
     log_artifacts(client, run_id, task.model, datamodule, curves)
     lineage.log_model(cfg.tracking.uri, client.get_run(run_id), task.model, datamodule, resolved_config(cfg))  # after the metrics, which it links
     return scalars
+
+
+def tester(cfg, **kwargs) -> L.Trainer:
+    """A one-process Trainer of cfg.trainer's accelerator and precision, so that the test split is
+    scored once, whole, whatever strategy trained the model. After a multi-process fit the process
+    group is closed first, so that no metric waits for ranks that are gone."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
+    return build("trainer", cfg.trainer, devices=1, num_nodes=1, strategy="auto", **kwargs)
 
 
 def test(trainer: L.Trainer, task: PredictionTask, datamodule, ckpt_path: str | None = None) -> tuple[dict[str, float], dict[str, list[float]]]:
@@ -364,10 +400,10 @@ def sweep_job(cfg: DictConfig) -> float | None:
 @hydra.main(version_base="1.3", config_path=config_dir(), config_name="config")
 def main(cfg: DictConfig) -> float | None:
     quiet.install()
-    if sweep.in_multirun():
+    if sweep.in_multirun() and ranks.is_leader():
         return sweep_job(cfg)
     try:
-        return train(cfg)["test/mse"]
+        return train(cfg).get("test/mse")  # None on a rank beside rank zero (bench.ranks)
     except ConfigError as error:
         if os.environ.get("HYDRA_FULL_ERROR") == "1":
             raise

@@ -49,6 +49,8 @@ class EpochLines(L.Callback):
         self._start = time.perf_counter()
 
     def on_train_epoch_end(self, trainer, module):  # Lightning calls it after the epoch's validation
+        if not trainer.is_global_zero:  # several processes train one run: rank zero speaks for it
+            return
         figures = "  ".join(f"{name} {float(value):.6g}" for name, value in trainer.progress_bar_metrics.items())
         epochs = f"/{trainer.max_epochs}" if trainer.max_epochs and trainer.max_epochs > 0 else ""  # none: max_steps ends it
         steps, seconds = trainer.estimated_stepping_batches, time.perf_counter() - self._start

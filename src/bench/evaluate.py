@@ -24,7 +24,7 @@ from mlflow.exceptions import MlflowException
 from omegaconf import OmegaConf
 
 from bench import lineage, quiet
-from bench.app import check_settings, log_artifacts, print_results, test
+from bench.app import check_settings, log_artifacts, print_results, test, tester
 from bench.components import build, set_up
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
@@ -68,7 +68,7 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     check_settings(cfg, datamodule, model)
     set_up(datamodule)
     task = PredictionTask(model, None, Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets))
-    trainer = build("trainer", cfg.trainer, logger=False, callbacks=[], enable_progress_bar=False, enable_checkpointing=False)
+    trainer = tester(cfg, logger=False, callbacks=[], enable_progress_bar=False, enable_checkpointing=False)
 
     known = source.data.tags
     tags = {key: known[key] for key in ("model", "data") if key in known} | {"seed": str(cfg.data.get("seed", known.get("seed", "")))}

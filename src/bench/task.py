@@ -63,7 +63,9 @@ class PredictionTask(L.LightningModule):
         if self.extrap_start is not None:  # val/mse stays the one-step error
             predictions = self.model(batch["frames"], batch["actions"])
         mse = F.mse_loss(predictions[:, 1:], batch["frames"][:, 1:])
-        self.log_dict({"val/loss": loss, "val/mse": mse}, prog_bar=True, batch_size=len(predictions))
+        # sync_dist: under several processes every rank sees its share of val, and early stopping and
+        # best.ckpt must judge the mean over all of it (a no-op in one process)
+        self.log_dict({"val/loss": loss, "val/mse": mse}, prog_bar=True, batch_size=len(predictions), sync_dist=True)
 
     def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         self.evaluation.update(self.model, batch)

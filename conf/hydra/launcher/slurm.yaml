@@ -1,5 +1,5 @@
 # SLURM through hydra-submitit-launcher (`pip install -e '.[slurm]'`): one sbatch job per Hydra
-# job, one process per job (no DDP inside a job), all reporting to one MLflow server:
+# job, all reporting to one MLflow server:
 #   python -m bench -m tracking=server model.num_gu=1,2,4,8 seed=0,1,2 hydra/launcher=slurm \
 #     hydra.launcher.partition=gpu hydra.launcher.gpus_per_node=1 trainer.accelerator=gpu
 # Resources are keys of this file (hydra.launcher.KEY=value); every key of submitit's SlurmQueueConf
@@ -12,7 +12,7 @@ defaults:
 
 timeout_min: 60          # wall-clock limit per job
 nodes: 1
-tasks_per_node: 1        # one process per job: the harness does not use DDP
+tasks_per_node: 1        # N with trainer.strategy=ddp trainer.devices=N: one run trained by N tasks (README)
 cpus_per_task: 4         # torch threads follow it (OMP_NUM_THREADS in setup); `threads=N` overrides
 mem_gb: 8
 gpus_per_node: 0         # set 1 together with trainer.accelerator=gpu
