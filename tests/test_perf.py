@@ -114,3 +114,17 @@ def test_the_port_is_timed_in_turn_with_prednet_and_feeds_its_target(tmp_path):
     empty.mkdir()
     failed = main(["--sections", "port", "--port", str(empty), "--out", str(tmp_path)])
     assert "no prednet.py there" in failed["errors"]["port"]
+
+
+def test_runs_started_together_are_timed_against_the_same_runs_in_sequence(tmp_path):
+    """--quick: 2 tiny runs in sequence and together, and (--concurrency-fixed) together at torch's
+    default threads each; every run finishes, the rows feed the target and the table."""
+    report = main(["--quick", "--sections", "concurrency", "--concurrency-fixed", "--out", str(tmp_path)])
+    shared, fixed = report["concurrency"]
+    assert (shared["runs"], shared["threads"]) == (2, "shared") and fixed["threads"].startswith("threads=")
+    assert shared["finished"] == fixed["finished"] == 4 and fixed["sequence_s"] == shared["sequence_s"]  # one sequence for both
+    assert shared["throughput"] == shared["sequence_s"] / shared["together_s"] > 0
+    (target,) = [t for t in report["targets"] if t["target"] == "concurrent_throughput"]
+    assert target["value"] == shared["throughput"]  # the shared rows only
+    text = (tmp_path / "perf.md").read_text()
+    assert "## Runs started together (`python -m bench model=afa trainer.max_steps=4 data.num_sequences=" in text and "| 2 | shared |" in text

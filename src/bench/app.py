@@ -24,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from bench import figures, lineage, quiet, ranks, sweep, trainer_args  # trainer_args also registers the trainer/lightning config
 from bench.callbacks import EpochLines, PlateauStopping, TrainThroughput, ValidateAtMaxSteps, stopping_reason
 from bench.components import build, set_up
+from bench.cores import SharedCores
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
 from bench.provenance import REUSE_MODES, code_changed, code_of, same_code, source_tags
@@ -151,26 +152,31 @@ def config_lock(checkpoints: Path):
 
 def train(cfg: DictConfig) -> dict[str, float]:
     """One run: returns the logged scalars. Raises ConfigError before anything is written."""
-    uri = cfg.tracking.uri
     check_run_keys(cfg)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    with SharedCores(cfg.threads) as cores:  # its slot of the machine's cores (bench.cores), for the whole run
+        return train_sharing(cfg, cores)
+
+
+def train_sharing(cfg: DictConfig, cores: SharedCores) -> dict[str, float]:
+    """train() with its share of the cores: set up, then follow rank zero or be the run."""
+    uri = cfg.tracking.uri
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     datamodule, model = prepare(cfg)
     evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets)
     task = PredictionTask(model, instantiate(cfg.optim), evaluation, cfg.train.extrap_start, cfg.train.extrap_from_epoch)
     if not ranks.is_leader():
-        return follow(cfg, datamodule, task)
+        return follow(cfg, datamodule, task, cores)
+    log.info("torch threads %d: %s", cores.threads, cores.why)
 
     client = RetryingClient(uri)
     experiment_id = ensure_experiment(uri, cfg.tracking.experiment)
-    tags = {**run_tags(cfg), "data_hash": datamodule.data_hash, "torch_threads": str(torch.get_num_threads())}
+    tags = {**run_tags(cfg), "data_hash": datamodule.data_hash, "torch_threads": str(cores.threads), "torch_threads_why": cores.why}
     checkpoints = Path(cfg.checkpoint_dir) / tags["config_hash"]
     with config_lock(checkpoints):
-        return train_locked(cfg, datamodule, task, client, experiment_id, tags, checkpoints)
+        return train_locked(cfg, datamodule, task, client, experiment_id, tags, checkpoints, cores)
 
 
-def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: str, tags: dict[str, str], checkpoints: Path):
+def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: str, tags: dict[str, str], checkpoints: Path, cores: SharedCores):
     """Skip to the configuration's newest run if it is FINISHED, resume it from last.ckpt if it is
     not, or train a new run; with reuse=same_code (the default) only a run of this code_version is
     skipped to or resumed, and one of other code is left as it is and retrained as a new run."""
@@ -209,7 +215,7 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
         log.info("MLflow run %s (experiment %s)", run_id, cfg.tracking.experiment)
     ranks.publish(checkpoints, run_id, resume)
     try:
-        scalars = fit_and_evaluate(cfg, datamodule, task, client, run_id, checkpoints, resume)
+        scalars = fit_and_evaluate(cfg, datamodule, task, client, run_id, checkpoints, resume, cores)
     except KeyboardInterrupt:
         client.set_terminated(run_id, "KILLED")
         raise
@@ -232,24 +238,24 @@ def retraining_line(previous, tags: dict[str, str]) -> str:
     )
 
 
-def follow(cfg: DictConfig, datamodule, task: PredictionTask) -> dict[str, float]:
+def follow(cfg: DictConfig, datamodule, task: PredictionTask, cores: SharedCores) -> dict[str, float]:
     """A rank beside rank zero (bench.ranks): trains along from rank zero's plan and logs nothing;
     rank zero alone evaluates and logs the run."""
     checkpoints = Path(cfg.checkpoint_dir) / config_hash(cfg)
     plan = ranks.await_plan(checkpoints)
     if plan["run_id"] is not None:
-        fit(cfg, datamodule, task, checkpoints, Path(plan["resume"]) if plan["resume"] else None, logger=False)
+        fit(cfg, datamodule, task, checkpoints, Path(plan["resume"]) if plan["resume"] else None, False, cores)
     return {}
 
 
-def fit(cfg, datamodule, task: PredictionTask, checkpoints: Path, resume: Path | None, logger):
+def fit(cfg, datamodule, task: PredictionTask, checkpoints: Path, resume: Path | None, logger, cores: SharedCores):
     """Lightning's fit (from `resume` if given) with the harness's callbacks: (trainer, its
     ModelCheckpoint, its PlateauStopping or None, its TrainThroughput, training seconds)."""
     throughput = TrainThroughput()
     # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
     checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
     plateau = PlateauStopping(cfg.train.patience, cfg.train.min_delta) if cfg.train.patience is not None else None
-    callbacks = [throughput, checkpoint, ValidateAtMaxSteps(), *([plateau] if plateau else []), *([] if progress_bar(cfg) else [EpochLines()])]
+    callbacks = [cores, throughput, checkpoint, ValidateAtMaxSteps(), *([plateau] if plateau else []), *([] if progress_bar(cfg) else [EpochLines()])]
     trainer = build("trainer", cfg.trainer, logger=logger, callbacks=callbacks, enable_progress_bar=progress_bar(cfg))
     started = time.perf_counter()
     if any(p.requires_grad for p in task.model.parameters()):  # copy-last has nothing to train
@@ -263,20 +269,20 @@ def progress_bar(cfg) -> bool:
     return sys.stderr.isatty() if bar is None else bar
 
 
-def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClient, run_id: str, checkpoints: Path, resume: Path | None):
+def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClient, run_id: str, checkpoints: Path, resume: Path | None, cores: SharedCores):
     """Train (from `resume` if given), test, log; returns the scalars."""
     logger = RunLogger(tracking_uri=cfg.tracking.uri, run_id=run_id)
     if resume is None:
         log_config(client, run_id, cfg)
         log_deviations(client, run_id, task.model, datamodule)
         client.log_inputs(run_id, datasets=lineage.dataset_inputs(choice("data"), OmegaConf.to_container(cfg.data, resolve=True), datamodule))
-    trainer, checkpoint, plateau, throughput, train_seconds = fit(cfg, datamodule, task, checkpoints, resume, logger)
+    trainer, checkpoint, plateau, throughput, train_seconds = fit(cfg, datamodule, task, checkpoints, resume, logger, cores)
     trainable = any(p.requires_grad for p in task.model.parameters())
     ended = stopping_tags(checkpoint, trainer, plateau) if trainable else {}  # before test(), which reloads best.ckpt's callback states
     client.set_tag(run_id, "evaluated_checkpoint", evaluated_checkpoint(checkpoint, trainer) if trainable else "none (nothing to train)")
     processes = trainer.world_size
     if processes > 1:  # the other ranks have exited: the test split is scored once, whole, here
-        trainer = tester(cfg, logger=logger, callbacks=[checkpoint, *([plateau] if plateau else [])], enable_progress_bar=progress_bar(cfg))  # the fit's stateful callbacks, whose states best.ckpt holds
+        trainer = tester(cfg, logger=logger, callbacks=[cores, checkpoint, *([plateau] if plateau else [])], enable_progress_bar=progress_bar(cfg))  # the fit's stateful callbacks, whose states best.ckpt holds
     task.eval()
     # The checkpoint with the lowest val/loss, as a user of ModelCheckpoint expects, not the last weights.
     best = checkpoint.best_model_path if trainable else ""  # none if no validation ran (trainer.limit_val_batches=0)
@@ -287,6 +293,7 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     # every rank trains on its own share of each step's batches: the run's rate is the sum over ranks
     scalars.update({"perf/train_seq_per_s": throughput.per_second * processes, "train_time_s": train_seconds})
     log_results(client, run_id, scalars, curves)
+    client.set_tag(run_id, "torch_threads", ",".join(map(str, sorted(cores.used))))  # more than one if runs beside it came or went
     log_artifacts(client, run_id, task.model, datamodule, curves)
     lineage.log_model(cfg.tracking.uri, client.get_run(run_id), task.model, datamodule, resolved_config(cfg))  # after the metrics, which it links
     return scalars

@@ -222,7 +222,7 @@ def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, f
         judged = int(trained_runs.stopping.str.endswith("(judged)").sum())
         judged_text = f" ({judged} judged from their logged val/loss: made before runs were tagged)" if judged else ""
         lines.append(f"Convergence: of {len(trained_runs)} trained runs, {', '.join(counts)}{judged_text}")
-    threads = sorted(set(column(runs, "tags.torch_threads")) - {""}, key=int)
+    threads = sorted({count for used in column(runs, "tags.torch_threads") for count in used.split(",")} - {""}, key=int)  # "2,1": it changed (bench.cores)
     if threads:
         lines.append(f"Torch threads per run: {', '.join(threads)} (another count sums in another order: results differ in the 4th digit)")
     checkpoints = column(finished, "tags.evaluated_checkpoint")

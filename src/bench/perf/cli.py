@@ -21,7 +21,7 @@ from bench.perf.workloads import DEFAULT_MODELS, MODELS, PRECISIONS, SIZES, bf16
 RUNNERS = {  # in this order: memory reuses the steps' subprocess rows
     "port": port.section_port, "steps": sections.section_steps, "num_gu": sections.section_num_gu, "seq_len": sections.section_seq_len,
     "memory": sections.section_memory, "generation": sections.section_generation,
-    "harness": harness.section_harness, "sweep": harness.section_sweep,
+    "harness": harness.section_harness, "sweep": harness.section_sweep, "concurrency": harness.section_concurrency,
 }  # fmt: skip
 
 
@@ -42,6 +42,8 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--batch", type=int, help="batch size at every size (default per size: 32, 32, 8, 4)")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's, all cores)")
     parser.add_argument("--port", metavar="DIR", help="a checkout of zcrwind/PredNet_pytorch (NOTES.md's CPU patches): time it against PredNet, steps in turn")
+    parser.add_argument("--concurrency", default="1,2,4", help="counts of runs started together (concurrency section)")
+    parser.add_argument("--concurrency-fixed", action="store_true", help="also time each count with every run at torch's default threads (no sharing)")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     parser.add_argument("--child-all", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--result", help=argparse.SUPPRESS)
@@ -57,6 +59,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
             parser.error(f"--{flag}: unknown {', '.join(unknown)}; use {', '.join(known)}")
         setattr(args, flag, values)
     args.num_gu, args.seq_lens, args.harness_overrides = [1, 2, 4, 8], [10, 20, 40], rest
+    args.concurrency, args.concurrency_overrides = [int(count) for count in args.concurrency.split(",")], []
     if args.quick:
         given = " ".join(argv)
         args.sizes = args.sizes if "--sizes" in given else ["port"]
@@ -68,6 +71,8 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
         args.batch = args.batch or 4
         args.threads = args.threads or 1  # on a busy machine 2 threads make tiny steps erratic
         args.num_gu, args.seq_lens = [1, 2], [5, 10]
+        args.concurrency = args.concurrency if "--concurrency " in given or "--concurrency=" in given else [2]
+        args.concurrency_overrides = ["trainer.max_steps=4", "data.num_sequences={train: 128, val: 32, test: 32}"]
     return args, rest
 
 

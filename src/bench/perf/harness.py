@@ -1,14 +1,18 @@
 """Where the wall time of a `python -m bench` run goes (an instrumented run in a child process),
-and what a 4-job joblib sweep costs with one and with two jobs at a time."""
+what a 4-job joblib sweep costs with one and with two jobs at a time, and what runs started
+together on one machine keep of the throughput of the same runs one after the other."""
 
 from __future__ import annotations
 
 import functools
+import os
 import subprocess
 import sys
 import tempfile
 import time
 from collections import defaultdict
+
+import torch
 
 from bench.perf.children import run_child
 from bench.perf.workloads import compose_config, load, log
@@ -20,6 +24,10 @@ SWEEP_OVERRIDES = [
 ]  # fmt: skip: default data and a quarter of the default epochs: jobs of about 40 s each on one core.
 # Each parallel worker pays its imports (about 7 s) and the sweep's parent its start and report
 # (about 12 s) whatever the job length; with 20 s jobs that alone held the speed-up to 1.5x.
+
+
+# The runs of the concurrency section: the default run, cut to 64 steps (one epoch at 32 a batch).
+CONCURRENT_OVERRIDES = ["model=afa", "trainer.max_steps=64", "trainer.enable_progress_bar=false"]
 
 
 class Ledger:
@@ -186,3 +194,41 @@ def section_sweep(args, report: dict) -> None:
         log(f"  sweep n_jobs={n_jobs}: {wall:.1f} s, {finished}/4 jobs finished, rc {completed.returncode}")
     if len(rows) == 2 and all(row["returncode"] == 0 for row in rows):
         report["sweep_speedup"] = rows[0]["wall_s"] / rows[1]["wall_s"]
+
+
+def runs_wall(count: int, together: bool, overrides: list[str]) -> tuple[float, int]:
+    """(wall seconds, runs that finished) of `count` runs (seeds 0..count-1, each in a folder and
+    database of its own), started all at once or one after the other."""
+    with tempfile.TemporaryDirectory(prefix="bench-perf-concurrent-") as folder:
+        commands = [[sys.executable, "-m", "bench", *overrides, f"seed={seed}"] for seed in range(count)]
+        folders = [f"{folder}/{seed}" for seed in range(count)]
+        for path in folders:
+            os.mkdir(path)
+        start, finished = time.perf_counter(), 0
+        if together:
+            processes = [subprocess.Popen(command, cwd=path, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) for command, path in zip(commands, folders)]
+            finished = sum(process.communicate(timeout=3600)[0].count("results: model=") for process in processes)
+        else:
+            for command, path in zip(commands, folders):
+                finished += subprocess.run(command, cwd=path, capture_output=True, text=True, timeout=3600).stdout.count("results: model=")
+        return time.perf_counter() - start, finished
+
+
+def section_concurrency(args, report: dict) -> None:
+    """1, 2 and 4 default runs (64 steps) started together against the same runs in sequence: the
+    share of the sequence's throughput they keep (bench.cores splits torch's threads among them).
+    --concurrency-fixed adds each count started together with threads=<torch's default> per run,
+    as before runs shared the cores: every run spins a thread on every core."""
+    rows = report.setdefault("concurrency", [])
+    modes = [("shared", [])] + ([(f"threads={torch.get_num_threads()}", [f"threads={torch.get_num_threads()}"])] if args.concurrency_fixed else [])
+    for count in args.concurrency:
+        for mode, extra in modes:
+            overrides = list({o.split("=")[0]: o for o in [*CONCURRENT_OVERRIDES, *args.concurrency_overrides, *extra]}.values())  # later keys win
+            load_start = load()
+            if not extra:  # a run alone takes torch's default in either mode: one sequence serves both
+                sequence_s, sequence_done = runs_wall(count, False, overrides)
+            together_s, together_done = runs_wall(count, True, overrides)
+            row = {"runs": count, "threads": mode, "sequence_s": sequence_s, "together_s": together_s, "throughput": sequence_s / together_s,
+                   "finished": sequence_done + together_done, "expected": 2 * count, "load_start": load_start, "load_end": load(), "overrides": overrides}  # fmt: skip
+            rows.append(row)
+            log(f"  {count} runs ({mode}): {sequence_s:.1f} s in sequence, {together_s:.1f} s together: {row['throughput']:.0%} of the throughput")

@@ -11,6 +11,7 @@ TARGETS = {  # (description, comparison, value)
     "seq_len_40_over_10": ("seq_len 40 step <= 4.4x seq_len 10", "<=", 4.4),
     "mlflow_share": ("MLflow logging < 5% of a default run", "<", 0.05),
     "sweep_speedup": ("4-job sweep n_jobs=2 >= 1.6x faster than n_jobs=1", ">=", 1.6),
+    "concurrent_throughput": ("2 and 4 runs started together keep >= 90% of their throughput in sequence", ">=", 0.9),
 }
 
 
@@ -31,6 +32,9 @@ def measured(report: dict) -> dict[str, float]:
         values["mlflow_share"] = report["harness"]["groups"]["mlflow"]
     if "sweep_speedup" in report:
         values["sweep_speedup"] = report["sweep_speedup"]
+    together = [row["throughput"] for row in report.get("concurrency", []) if row["runs"] > 1 and row["threads"] == "shared"]
+    if together:
+        values["concurrent_throughput"] = min(together)
     return values
 
 
@@ -206,6 +210,13 @@ def harness_tables(report: dict) -> list[str]:
         if "sweep_speedup" in report:
             lines.append(f"\nspeed-up n_jobs=2 over n_jobs=1: {report['sweep_speedup']:.2f}x")
         lines.append("")
+    if report.get("concurrency"):
+        shown = [o for o in report["concurrency"][0]["overrides"] if not o.startswith(("trainer.enable_progress_bar", "threads="))]
+        lines += ["## Runs started together (`python -m bench " + " ".join(shown) + " seed=N`, seeds 0..N-1)", "",
+                  "| runs | threads | in sequence s | together s | throughput kept | finished | load |", "| ---: | --- | ---: | ---: | ---: | ---: | --- |"]  # fmt: skip
+        for r in report["concurrency"]:
+            lines.append(f"| {r['runs']} | {r['threads']} | {r['sequence_s']:.1f} | {r['together_s']:.1f} | {r['throughput']:.0%} | {r['finished']}/{r['expected']} | {load_range(r)} |")
+        lines += ["", "`shared`: each run takes torch's default threads divided by the bench runs on the machine (bench.cores).", ""]
     return lines
 
 

@@ -1,0 +1,108 @@
+"""Runs that share a machine share its cores.
+
+torch's OpenMP threads spin while they wait for work, which makes a run alone fast; but two runs
+that each spin a thread on every core keep preempting each other's spinners, and on a 2-core
+machine a pair took 6.6 times as long as the same two runs one after the other (README, "Runs that
+share a machine"). Passive waiting (OMP_WAIT_POLICY=PASSIVE) cures the pair and slows a run alone
+by half. So each run holds a slot, a locked file in one folder per user of the machine, for its
+life, and uses torch's default thread count divided by the slots held (at least one), recounted
+once a second while it trains, validates and tests: alone it keeps every thread, and runs that
+start or end beside it change its share within a second. `threads=N` fixes the count (the run
+still holds a slot, so the others count it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import logging
+import os
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import lightning as L
+import torch
+
+log = logging.getLogger("bench")
+
+FOLDER = Path(tempfile.gettempdir()) / f"bench-runs-{os.getuid()}"
+DEFAULT_THREADS = torch.get_num_threads()  # torch's own choice here (OMP_NUM_THREADS, else the cores), before any run changes it
+RECOUNT_S = 1.0
+
+
+def live_runs(folder: Path = FOLDER) -> int:
+    """Slots whose holder is alive (it holds the file's flock); a dead holder's file is removed."""
+    count = 0
+    for path in folder.glob("*.run"):
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except FileNotFoundError:
+            continue  # released meanwhile
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            count += 1
+        else:  # nobody holds it: its run died without releasing it (kill -9)
+            with contextlib.suppress(FileNotFoundError):
+                path.unlink()
+        finally:
+            os.close(fd)
+    return count
+
+
+class SharedCores(L.Callback):
+    """This run's slot (a context manager around the run) and its thread count (a callback)."""
+
+    def __init__(self, threads: int | None, folder: Path = FOLDER):
+        self.fixed, self.folder = threads, folder
+        self.fd: int | None = None
+        self.threads, self.runs, self.checked = DEFAULT_THREADS, 1, 0.0
+        self.used: set[int] = set()  # every count the run took
+
+    def __enter__(self) -> SharedCores:
+        self.folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        partial = self.folder / f".{uuid.uuid4().hex}"  # not a *.run yet: nobody counts it before it is locked
+        self.fd = os.open(partial, os.O_RDWR | os.O_CREAT, 0o600)
+        fcntl.flock(self.fd, fcntl.LOCK_EX)
+        self.path = partial.with_name(f"{os.getpid()}-{partial.name[1:9]}.run")
+        os.rename(partial, self.path)  # the lock goes with the file
+        self.recount(force=True)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+        os.close(self.fd)
+
+    @property
+    def why(self) -> str:
+        if self.fixed:
+            return f"threads={self.fixed}"
+        if self.runs == 1:
+            return "torch's default here, no other bench run on this machine (threads=N sets it)"
+        return f"torch's default here ({DEFAULT_THREADS}) divided among {self.runs} bench runs on this machine (threads=N sets it)"
+
+    def recount(self, force: bool = False) -> None:
+        """Take this run's share, at most once a RECOUNT_S."""
+        now = time.monotonic()
+        if not force and now - self.checked < RECOUNT_S:
+            return
+        self.checked, self.runs = now, max(1, live_runs(self.folder))
+        threads = self.fixed or max(1, DEFAULT_THREADS // self.runs)
+        if threads != torch.get_num_threads():
+            if not force:
+                log.info("torch threads %d -> %d: %s", torch.get_num_threads(), threads, self.why)
+            torch.set_num_threads(threads)
+        self.threads = threads
+        self.used.add(threads)
+
+    def on_train_batch_start(self, *args) -> None:
+        self.recount()
+
+    def on_validation_batch_start(self, *args) -> None:
+        self.recount()
+
+    def on_test_batch_start(self, *args) -> None:
+        self.recount()

@@ -1,0 +1,68 @@
+"""Runs that share a machine share its cores (bench.cores): the slot count and the share."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+
+import torch
+from conftest import QUICK
+from mlflow import MlflowClient
+
+from bench import cores
+from bench.cores import SharedCores, live_runs
+
+
+def test_runs_beside_each_other_split_torchs_threads_and_take_them_back(tmp_path, monkeypatch):
+    """Alone a run keeps torch's default; with a second slot each takes half, a third rounds down to
+    one at least; when the others end the run takes its threads back (within RECOUNT_S)."""
+    monkeypatch.setattr(cores, "DEFAULT_THREADS", 4)
+    monkeypatch.setattr(cores, "RECOUNT_S", 0.0)
+    before = torch.get_num_threads()
+    try:
+        with SharedCores(None, tmp_path) as first:
+            assert (first.threads, first.runs) == (4, 1) and "no other bench run" in first.why
+            with SharedCores(None, tmp_path) as second:
+                assert (second.threads, second.runs) == (2, 2)
+                first.recount()
+                assert first.threads == 2 and torch.get_num_threads() == 2 and "divided among 2 bench runs" in first.why
+                with SharedCores(None, tmp_path), SharedCores(None, tmp_path), SharedCores(None, tmp_path):
+                    first.recount()
+                    assert first.threads == 1  # 4 // 5 rounds down to zero: at least one
+                with SharedCores(3, tmp_path) as fixed:
+                    assert fixed.threads == 3 and fixed.why == "threads=3"  # threads=N wins, and counts for the others
+                    first.recount()
+                    assert first.runs == 3
+            first.recount()
+            assert first.threads == 4 and first.used == {1, 2, 4}
+        assert live_runs(tmp_path) == 0 and not list(tmp_path.iterdir())
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_the_slot_of_a_killed_run_is_not_counted(tmp_path):
+    """kill -9 skips the release: the kernel drops the flock, and the next count removes the file."""
+    code = f"from bench.cores import SharedCores; import time; s = SharedCores(None, __import__('pathlib').Path({str(tmp_path)!r})).__enter__(); print('held', flush=True); time.sleep(60)"
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "held"
+    assert live_runs(tmp_path) == 1
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    assert len(list(tmp_path.glob("*.run"))) == 1 and live_runs(tmp_path) == 0 and not list(tmp_path.glob("*.run"))
+
+
+def test_a_run_beside_another_takes_its_share_and_says_why(workdir):
+    """A real run while this test holds a slot takes half of torch's default threads, and its tags
+    and log say so; threads=3 wins over the share."""
+    with SharedCores(None):
+        shared = subprocess.run([sys.executable, "-m", "bench", *QUICK, "tracking.uri=sqlite:///mlflow.db"], cwd=workdir, capture_output=True, text=True, timeout=300)
+        fixed = subprocess.run([sys.executable, "-m", "bench", *QUICK, "seed=1", "threads=3", "tracking.uri=sqlite:///mlflow.db"], cwd=workdir, capture_output=True, text=True, timeout=300)
+    assert shared.returncode == 0 and fixed.returncode == 0, shared.stderr[-2000:] + fixed.stderr[-2000:]
+    client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")  # absolute: MLflow caches a store by its URI
+    tags = {run.data.params["seed"]: run.data.tags for run in client.search_runs([client.get_experiment_by_name("bench").experiment_id])}
+    # another bench run elsewhere on this machine (a sweep beside the tests) only lowers the share
+    assert max(map(int, tags["0"]["torch_threads"].split(","))) <= max(1, cores.DEFAULT_THREADS // 2) and "bench runs on this machine" in tags["0"]["torch_threads_why"]
+    assert tags["1"]["torch_threads"] == "3" and tags["1"]["torch_threads_why"] == "threads=3"
+    assert "bench runs on this machine" in shared.stdout  # the run's log line says it too
