@@ -42,6 +42,18 @@ QUICK = [
 JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
 
 
+@pytest.fixture(autouse=True)
+def tracking_uri_stays_in_its_test():
+    """mlflow.set_tracking_uri also sets MLFLOW_TRACKING_URI in os.environ (MLflow 3), which every
+    later test's `python -m bench.evaluate` would inherit and read as its store."""
+    before = os.environ.get("MLFLOW_TRACKING_URI")
+    yield
+    if before is None:
+        os.environ.pop("MLFLOW_TRACKING_URI", None)
+    else:
+        os.environ["MLFLOW_TRACKING_URI"] = before
+
+
 @pytest.fixture
 def workdir(tmp_path, monkeypatch):
     """An empty working directory holding this test's mlflow.db."""
