@@ -47,7 +47,9 @@ def apply_overrides(cfg, overrides: list[str]) -> None:
     cfg.merge_with_dotlist(list(overrides))
 
 
-def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
+def load_logged(run_id: str, uri: str, overrides: list[str]):
+    """(a client of `uri`, the run, its logged model's URI, the model's config with `overrides`, the
+    model on the CPU)."""
     check_uri(uri)
     client = RetryingClient(uri)
     try:
@@ -64,6 +66,11 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     model = mlflow.pytorch.load_model(model_uri, map_location="cpu")
     if hasattr(model, "closed_loop"):  # the PredNet family's configured loop follows eval.closed_loop
         model.closed_loop = cfg.eval.closed_loop
+    return client, source, model_uri, cfg, model
+
+
+def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
+    client, source, model_uri, cfg, model = load_logged(run_id, uri, overrides)
     datamodule = build("data", cfg.data)
     check_settings(cfg, datamodule, model)
     set_up(datamodule)
@@ -92,18 +99,24 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     return scalars
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m bench.evaluate", description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run_id", metavar="RUN_ID", help="the MLflow run whose logged model to evaluate")
-    parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="data.* and eval.* settings to evaluate under")
+def run_command(prog: str, doc: str, action, run_help: str, metavar: str, overrides_help: str, argv: list[str] | None) -> None:
+    """The command line of a command on a logged model (bench.evaluate, bench.control):
+    `action(run_id, overrides, uri)`, bad input as one line and exit code 2."""
+    parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_id", metavar="RUN_ID", help=run_help)
+    parser.add_argument("overrides", nargs="*", metavar=metavar, help=overrides_help)
     parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"), help="the tracking store holding the run")
     args = parser.parse_args(argv)
     quiet.install()
     try:
-        evaluate(args.run_id, args.overrides, args.tracking_uri)
+        action(args.run_id, args.overrides, args.tracking_uri)
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
+
+
+def main(argv: list[str] | None = None) -> None:
+    run_command("python -m bench.evaluate", __doc__, evaluate, "the MLflow run whose logged model to evaluate", "KEY=VALUE", "data.* and eval.* settings to evaluate under", argv)
 
 
 if __name__ == "__main__":

@@ -87,3 +87,21 @@ def unit_outputs(model, example: dict, step: int):
             _show(axes[layer, column], (image - low) / (high - low + 1e-8), title)
     figure.tight_layout()
     return figure
+
+
+def control_strips(shown: list[tuple[str, object, dict]], space):
+    """bench.control: per episode a row of the goal, the context frames and the frames the model's
+    plan produced, each executed frame titled with the action that led to it (`space.describe`)."""
+    columns = max(1 + len(episode.frames) + len(result["actions"]) for _, episode, result in shown)
+    figure, axes = plt.subplots(len(shown), columns, figsize=(1.4 * columns, 1.5 * len(shown)), squeeze=False)
+    for row, (title, episode, result) in enumerate(shown):
+        context = len(episode.frames)
+        _show(axes[row, 0], episode.goal, "goal")
+        for t, frame in enumerate(result["frames"]):
+            label = f"x{t} (context)" if t < context else f"x{t} after {space.describe(result['actions'][t - context])}"
+            _show(axes[row, 1 + t], frame, label)
+        for column in range(1 + len(result["frames"]), columns):
+            axes[row, column].axis("off")
+        axes[row, 0].set_ylabel(title, fontsize=8)
+    figure.tight_layout()
+    return figure

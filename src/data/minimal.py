@@ -25,12 +25,14 @@ import numpy as np
 import torch
 
 from data import SettingError
-from data.datamodule import SPLITS, SequenceDataModule
+from data.control import ActionSpace, ControlEpisode
+from data.datamodule import SPLITS, SequenceDataModule, split_seed
 
 MOVES = {  # action index -> (d_row, d_col)
     "right_down": [(0, 1), (1, 0)],
     "four": [(0, 1), (1, 0), (0, -1), (-1, 0)],
 }
+MOVE_NAMES = ("right", "down", "left", "up")  # of MOVES' entries, in their order
 POLICIES = ("random", "sticky", "constant")
 SHARES = {"train": (0.0, 0.8), "val": (0.8, 0.9), "test": (0.9, 1.0)}  # each split's part of sequence space: lo <= u < hi
 MAX_CANDIDATES = 1000  # a split gives up (SettingError) after 1000 x num_sequences / its share candidates: its part is (nearly) empty
@@ -148,6 +150,29 @@ class MinimalDataModule(SequenceDataModule):
             "subset/wrap": torch.from_numpy(wrapped),
         }
 
+    @property
+    def action_space(self) -> ActionSpace:
+        return ActionSpace("discrete", self.action_dim, MOVE_NAMES[: self.action_dim])
+
+    distance_unit = "cells"  # control: Manhattan distance on the wrapping grid
+
+    def control_episodes(self, count: int, context: int, horizon: int, seed: int) -> list[ControlEpisode]:
+        """`count` sequences of the test part of sequence space (drawn from `seed`), cut after
+        `context` frames; the goal is the object where the sequence's own actions put it `horizon`
+        steps later, and success is reaching its cell (tolerance 0 cells)."""
+        length = context + horizon
+        rng = np.random.default_rng([split_seed(self.seed, "test"), seed])
+        start, indices = self._select("test", rng, count)
+        indices = np.concatenate([indices, self._action_indices(rng, count)], axis=1)[:, :length]  # episodes longer than seq_len
+        rows, cols, _ = self.rollout(start, indices)
+        frames, actions = self.render(rows, cols), self.one_hot(indices)
+        episodes = []
+        for i in range(count):
+            goal = (rows[i, length - 1], cols[i, length - 1])
+            simulator = MinimalSimulator(self, (rows[i, context - 1], cols[i, context - 1]), goal)
+            episodes.append(ControlEpisode(simulator, frames[i, :context], actions[i, : context - 1], frames[i, length - 1], 0.0))
+        return episodes
+
     def example_sequences(self) -> dict[str, dict]:
         """The paper's Fig. 2-5: a right-moving and a down-moving object through the centre."""
         centre = np.array([self.height // 2, self.width // 2])  # [4, 6] at 8 x 12
@@ -165,3 +190,28 @@ class MinimalDataModule(SequenceDataModule):
                 "labels": [f"t={t}" for t in steps],
             }
         return examples
+
+
+class MinimalSimulator:
+    """The minimal world as a simulator (data/control.py): the object's cell, moved by one-hot actions."""
+
+    def __init__(self, world: MinimalDataModule, cell: tuple[int, int], goal: tuple[int, int]):
+        self.world, self.cell, self.goal = world, (int(cell[0]), int(cell[1])), goal
+
+    def act(self, action: torch.Tensor) -> None:
+        d_row, d_col = self.world.moves[int(action.argmax())]
+        self.cell = ((self.cell[0] + d_row) % self.world.height, (self.cell[1] + d_col) % self.world.width)
+
+    def observe(self) -> torch.Tensor:
+        return self.world.render(np.array(self.cell[0]), np.array(self.cell[1]))
+
+    def save(self) -> tuple[int, int]:
+        return self.cell
+
+    def restore(self, saved: tuple[int, int]) -> None:
+        self.cell = saved
+
+    def distance(self) -> float:
+        """Cells between the object and the goal's cell, across the wrapping borders (Manhattan)."""
+        gaps = [(self.goal[0] - self.cell[0]) % self.world.height, (self.goal[1] - self.cell[1]) % self.world.width]
+        return float(min(gaps[0], self.world.height - gaps[0]) + min(gaps[1], self.world.width - gaps[1]))

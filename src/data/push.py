@@ -51,6 +51,8 @@ import pybullet
 import torch
 
 from data import SettingError
+from data.control import ActionSpace, ControlEpisode
+from data.datamodule import split_seed
 from data.episodes import EpisodeDataModule, positive_int
 
 ASSETS = Path(__file__).parent / "assets"
@@ -470,6 +472,23 @@ class PushDataModule(EpisodeDataModule):
             f"{self.height} x {self.width} RGB frames, 2-D actions (the end effector's planar displacement); "
             "its numbers are not comparable with results published on those data sets"
         ]
+
+    action_space = ActionSpace("box", 2)
+    distance_unit = "cm"
+
+    def control_episodes(self, count: int, context: int, horizon: int, seed: int) -> list[ControlEpisode]:
+        """`count` episodes of the test part (seeded from the test split's seed and `seed`), each
+        at a push (data/push_control.py)."""
+        from data.push_control import control_episode  # it builds on this module
+
+        episodes, index = [], 0
+        while len(episodes) < count:
+            if index >= 20 * count:
+                raise SettingError(f"no push of an object within {horizon} steps in {index} episodes: lower plan.horizon or raise episode_length")
+            episode = control_episode(self.episode_settings(), (split_seed(self.seed, "test"), seed, index), context, horizon)
+            episodes += [episode] if episode else []
+            index += 1
+        return episodes
 
     def contact_share(self, split: str = "train") -> float:
         """The share of frames x_t, t >= 1, that a push made."""

@@ -1,0 +1,142 @@
+"""`python -m bench.control RUN_ID [plan.KEY=VALUE ...]`: does the model plan well? Control with the
+run's logged model in the loop, scored by task success, as a new run that points at the first (tag
+`controls_run`).
+
+    python -m bench.control RUN_ID                        # conf/plan/cem.yaml's budget
+    python -m bench.control RUN_ID plan.episodes=50 plan.horizon=6
+
+On `plan.episodes` held-out episodes of the run's world (data/control.py: the goal is the frame the
+episode's own actions reach `plan.horizon` steps after its first `plan.context` frames), the same
+planner (bench/planner.py: CEM, receding horizon) acts with three models of the world in turn,
+from the same state and with the same random draws:
+- `model`: the run's model, in its closed loop from the true frames seen so far;
+- `random`: no planning, a uniformly random action each step (the floor);
+- `oracle`: the world's own simulator, each candidate played and then restored (the ceiling).
+Logged: `control/success` (share of episodes that reached the goal within the world's tolerance
+in the step budget), `control/final_distance` (in the world's unit, tag `distance_unit`),
+`control/plan_s` (seconds of planning per control step), each also as `control/random_*` and
+`control/oracle_*`, and `control_strips.png` (a success and a failure of the model's). The store is
+--tracking-uri, else $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from bench import figures
+from bench.app import config_dir
+from bench.components import build
+from bench.errors import ConfigError
+from bench.evaluate import load_logged, run_command
+from bench.planner import CEM, model_costs, simulator_costs
+from bench.provenance import source_tags
+from bench.tracking import log_config, log_results, where_to_view
+from data.control import ControlEpisode
+
+PLANNERS = ("model", "random", "oracle")
+
+
+def plan_config(overrides: list[str]):
+    """conf/plan/cem.yaml with plan.KEY=VALUE overrides (existing keys only)."""
+    plan = OmegaConf.load(Path(config_dir()) / "plan" / "cem.yaml")
+    for override in overrides:
+        key, equals, _ = override.partition("=")
+        if not equals or not key.startswith("plan.") or key.removeprefix("plan.") not in plan:
+            raise ConfigError(f"{override!r}: use plan.KEY=VALUE with a key of conf/plan/cem.yaml ({', '.join(plan)})")
+    plan = OmegaConf.merge({"plan": plan}, OmegaConf.from_dotlist(overrides)).plan
+    for key in ("episodes", "context", "horizon", "samples", "iterations", "elites"):
+        if not isinstance(plan[key], int) or plan[key] < 1:
+            raise ConfigError(f"plan.{key}={plan[key]!r} is invalid: use a whole number, 1 or more")
+    if plan.elites > plan.samples:
+        raise ConfigError(f"plan.elites={plan.elites} is more than plan.samples={plan.samples}: keep at most as many elites as samples")
+    return plan
+
+
+def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: int, generator: np.random.Generator) -> dict:
+    """One episode with one planner: the simulator is put back where it started afterwards."""
+    simulator, start = episode.simulator, episode.simulator.save()
+    frames, actions, plan_s = list(episode.frames), list(episode.actions), []
+    for step in range(horizon):
+        if simulator.distance() <= episode.tolerance:
+            break
+        started = time.perf_counter()
+        if planner == "random":
+            action = space.sample(generator, ())
+        else:
+            past = torch.stack(actions) if actions else episode.actions  # [c - 1, A], empty at c = 1
+            costs = model_costs(model, torch.stack(frames), past, episode.goal) if planner == "model" else simulator_costs(simulator, episode.goal)
+            action = cem.plan(costs, space, horizon - step, generator)[0]
+            plan_s.append(time.perf_counter() - started)
+        simulator.act(action)
+        frames.append(simulator.observe())
+        actions.append(action)
+    distance = simulator.distance()
+    simulator.restore(start)
+    executed = actions[len(episode.actions) :]
+    return {"success": distance <= episode.tolerance, "distance": distance, "plan_s": plan_s, "frames": frames, "actions": executed}
+
+
+def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
+    plan = plan_config(overrides)
+    client, source, model_uri, cfg, model = load_logged(run_id, uri, [])
+    datamodule = build("data", cfg.data)
+    world = source.data.tags.get("data", "this world")
+    if not hasattr(datamodule, "control_episodes"):
+        raise ConfigError(f"data={world} has no control episodes (data/control.py): bench.control runs on data=minimal and data=push")
+    model.eval()
+    episodes = datamodule.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed)
+    cem, space = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing), datamodule.action_space
+    results = {planner: [] for planner in PLANNERS}
+    for index, episode in enumerate(episodes):
+        for planner in PLANNERS:  # the same draws for each
+            results[planner].append(act(episode, planner, model, cem, space, plan.horizon, np.random.default_rng([plan.seed, index])))
+
+    scalars = {}
+    for planner, done in results.items():
+        prefix = "control/" if planner == "model" else f"control/{planner}_"
+        scalars[f"{prefix}success"] = float(np.mean([r["success"] for r in done]))
+        scalars[f"{prefix}final_distance"] = float(np.mean([r["distance"] for r in done]))
+        if planner != "random":
+            scalars[f"{prefix}plan_s"] = float(np.mean([s for r in done for s in r["plan_s"]] or [0.0]))
+
+    known = source.data.tags
+    tags = {key: known[key] for key in ("model", "data", "seed") if key in known}
+    tags |= {**source_tags(), "controls_run": run_id, "evaluated_model": model_uri, "distance_unit": datamodule.distance_unit}
+    new_id = client.create_run(source.info.experiment_id, run_name=f"control-{source.info.run_name}", tags=tags).info.run_id
+    try:
+        log_config(client, new_id, OmegaConf.merge(cfg, {"plan": plan}))
+        log_results(client, new_id, scalars, {})
+        shown = [(f"{'success' if r['success'] else 'failure'} (episode {i})", episodes[i], r) for i, r in first_of_each(results["model"])]
+        if shown:
+            client.log_figure(new_id, figures.control_strips(shown, space), "control_strips.png")
+    except BaseException:
+        client.set_terminated(new_id, "FAILED")
+        raise
+    client.set_terminated(new_id, "FINISHED")
+    print(f"controlled with {model_uri} of run {run_id} as run {new_id}: {plan.episodes} episodes, goal {plan.horizon} steps ahead", flush=True)
+    for planner in PLANNERS:
+        prefix = "control/" if planner == "model" else f"control/{planner}_"
+        print(f"  {planner:<7} success {scalars[prefix + 'success']:.2f}  final distance {scalars[prefix + 'final_distance']:.2f} {datamodule.distance_unit}", flush=True)
+    print(f"view it: {where_to_view(uri, source.info.experiment_id, new_id)}", flush=True)
+    return scalars
+
+
+def first_of_each(done: list[dict]) -> list[tuple[int, dict]]:
+    """The first success and the first failure, by episode."""
+    found = {}
+    for index, result in enumerate(done):
+        found.setdefault(result["success"], (index, result))
+    return [found[key] for key in (True, False) if key in found]
+
+
+def main(argv: list[str] | None = None) -> None:
+    run_command("python -m bench.control", __doc__, control, "the MLflow run whose logged model plans", "plan.KEY=VALUE", "keys of conf/plan/cem.yaml", argv)
+
+
+if __name__ == "__main__":
+    main()

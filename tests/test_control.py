@@ -1,0 +1,79 @@
+"""bench.control: the planner with the world's own simulator (the oracle) reaches goals that random
+actions do not, a model blind to the action plans no better than random, and a run's logged model
+plans from the tracking store as a run of its own."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import QUICK, run_cli
+from mlflow import MlflowClient
+
+from bench.components import build
+from bench.control import act, plan_config
+from bench.planner import CEM
+from models.copylast import CopyLast
+
+
+@pytest.fixture
+def minimal(make_cfg):
+    return build("data", make_cfg(["data=minimal"]).data)
+
+
+def success(world, planner: str, model=None, episodes: int = 40) -> float:
+    plan = plan_config([])
+    cem = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing)
+    done = [act(episode, planner, model, cem, world.action_space, plan.horizon, np.random.default_rng([0, i]))
+            for i, episode in enumerate(world.control_episodes(episodes, plan.context, plan.horizon, 0))]  # fmt: skip
+    return float(np.mean([result["success"] for result in done]))
+
+
+def test_the_oracle_reaches_goals_random_actions_do_not(minimal):
+    """The goal is 5 moves of right or down away: random actions find the one order of them with
+    probability C(10, 5) / 4^5 = 0.25 on average; CEM playing candidates in the simulator finds it."""
+    episode = minimal.control_episodes(1, 2, 5, 0)[0]
+    start = episode.simulator.save()
+    assert 0 < episode.simulator.distance() <= 5  # reachable in the budget
+    oracle, random = success(minimal, "oracle"), success(minimal, "random")
+    assert oracle == 1.0 and random < 0.5, (oracle, random)
+    assert episode.simulator.save() == start  # each planner starts from the episode's state
+
+
+def test_a_model_blind_to_the_action_plans_no_better_than_random(minimal):
+    blind, random = success(minimal, "model", CopyLast()), success(minimal, "random")
+    assert blind < 0.5 and abs(blind - random) < 0.2, (blind, random)
+
+
+def test_a_logged_model_plans_as_a_run_of_its_own(workdir):
+    trained = run_cli(["model=afa", "data=minimal", *QUICK], workdir)
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")  # absolute: MLflow caches a store by its URI
+    (run,) = client.search_runs([client.get_experiment_by_name("bench").experiment_id])
+    result = run_cli([run.info.run_id, "plan.episodes=3", "plan.samples=16", "plan.elites=4"], workdir, module="bench.control")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "oracle  success 1.00" in result.stdout
+    (controlled,) = client.search_runs([run.info.experiment_id], f"tags.controls_run = '{run.info.run_id}'")
+    assert controlled.info.status == "FINISHED" and controlled.data.tags["distance_unit"] == "cells"
+    metrics = controlled.data.metrics
+    for key in ("control/success", "control/final_distance", "control/plan_s", "control/random_success", "control/oracle_success", "control/oracle_final_distance"):
+        assert key in metrics, key
+    assert metrics["control/oracle_success"] == 1.0 and metrics["control/plan_s"] > 0
+    assert controlled.data.params["plan.episodes"] == "3" and controlled.data.params["model.num_gu"] == "2"
+    assert "control_strips.png" in {a.path for a in client.list_artifacts(controlled.info.run_id)}
+
+    bad = run_cli([run.info.run_id, "plan.horizn=4"], workdir, module="bench.control")
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error: 'plan.horizn=4': use plan.KEY=VALUE with a key of conf/plan/cem.yaml")
+
+
+def test_a_push_episode_starts_where_its_policy_left_it_and_is_put_back(make_cfg):
+    """The push world's episode stands at a push (its goal moves an object by GOAL_PUSH): the live
+    simulator renders the context's last frame, and a planner's episode restores it exactly."""
+    world = build("data", make_cfg(["data=push"]).data)
+    (episode,) = world.control_episodes(1, 2, 5, 0)
+    simulator = episode.simulator
+    assert torch.equal(simulator.observe(), episode.frames[-1]) and simulator.distance() > episode.tolerance
+    before = simulator.distance()
+    result = act(episode, "random", None, CEM(4, 1, 2), world.action_space, 5, np.random.default_rng(0))
+    assert len(result["actions"]) == 5 and result["distance"] != before  # it moved, then was put back
+    assert torch.equal(simulator.observe(), episode.frames[-1]) and simulator.distance() == before
