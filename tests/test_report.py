@@ -216,3 +216,33 @@ def test_a_setting_equal_to_the_seed_is_still_a_setting(store):
     uri, _, _, tmp_path = store
     markdown = (report.write_report(uri, "single-seed", tmp_path / "reports") / "report.md").read_text()
     assert "train.extrap_from_epoch" in markdown and "data.seed" not in markdown
+
+
+def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
+    """bench.control's runs are not seeds: each training run carries its latest FINISHED control
+    run's control/* metrics (a FAILED one and an older one are not read), and the results table
+    and results.csv show them; a sweep report finds them outside the sweep."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.create_experiment("bench")
+    parent = client.create_run(experiment_id, run_name="c1", tags={"sweep_id": "c1", "sweep_parent": "true"}).info.run_id
+    successes = {"afa": [0.9, 1.0, 0.8], "prednet": [0.2, 0.3, 0.25]}
+    for model, shares in successes.items():
+        for seed, share in enumerate(shares):
+            tags = {"model": model, "data": "minimal", "seed": str(seed), "sweep_id": "c1", "mlflow.parentRunId": parent, **CLEAN, **PLATEAU}
+            trained = add_run(client, experiment_id, {"seed": seed}, tags, 0.01 if model == "afa" else 0.02)
+            for status, value in (("FINISHED", 0.0), ("FINISHED", share), ("FAILED", 0.5)):  # oldest first
+                controlled = client.create_run(experiment_id, tags={"model": model, "data": "minimal", "seed": str(seed), "controls_run": trained}).info.run_id
+                client.log_batch(controlled, metrics=[Metric(name, value, 0, 0) for name in ("control/success", "control/random_success")]
+                                 + [Metric("control/oracle_success", 1.0, 0, 0)])  # fmt: skip
+                client.set_terminated(controlled, status)
+                time.sleep(0.01)  # start times in order
+    folder = report.write_report(uri, "c1", tmp_path / "reports")
+    summary = pd.read_csv(folder / "summary.csv").set_index("configuration")
+    assert summary.loc["afa", "n"] == 3 and summary.loc["afa", "control/success_centre"] == pytest.approx(0.9)
+    assert summary.loc["prednet", "control/success_centre"] == pytest.approx(0.25) and summary.loc["prednet", "control/oracle_success_centre"] == 1.0
+    per_run = pd.read_csv(folder / "results.csv")
+    assert sorted(per_run["control/success"]) == sorted(successes["afa"] + successes["prednet"])
+    markdown = (folder / "report.md").read_text()
+    assert "Control: 6 of the runs' models planned" in markdown and "| control/success " in markdown
+    assert "| 0.9 ± 0.25 " in markdown.replace("  ", " ")  # afa's row: the arithmetic mean of a share

@@ -37,7 +37,8 @@ from bench.verdicts import BASELINE, HEADLINE, contrast_lines, contrast_table, c
 
 TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
 SIGNED = ("test/psnr", "test/ssim")  # not errors, and may be negative: arithmetic means
-NOT_ERRORS = (*SIGNED, "params", "train_time_s")  # arithmetic means: the log scale is for errors
+CONTROL_METRICS = ["control/success", "control/random_success", "control/oracle_success"]  # where runs were controlled (bench.control)
+NOT_ERRORS = (*SIGNED, "params", "train_time_s", *CONTROL_METRICS)  # arithmetic means: the log scale is for errors
 # The PredNet family is scored in each closed loop (bench.metrics.Evaluation); other models have one, rollout/mse_h.
 MODE_CURVES = {"lotter": "rollout_lotter/mse_h", "zero_error": "rollout_zero_error/mse_h"}
 
@@ -213,6 +214,9 @@ def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, f
     lines.append(f"Runs: {len(runs)} ({len(finished)} finished, {len(failed)} failed or unfinished)")
     if selection.evaluations:
         lines.append(f"Left out: {selection.evaluations} re-evaluations of trained models (`bench.evaluate`, tag `evaluates_run`): not seeds of their own")
+    if selection.controls:
+        lines.append(f"Control: {selection.controls} of the runs' models planned (`bench.control`, tag `controls_run`): `control/success` is the share of "
+                     "its episodes that reached the goal, beside random actions and the world's simulator as the model on the same episodes")
     lines.append(f"Code: {code_state(runs)[1]}")
     trained_runs = runs[trained(runs)]
     if len(trained_runs):
@@ -283,7 +287,8 @@ def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: 
     """The per-configuration table twice: numeric (summary.csv) and as text for the report; copy-last last."""
     finished = runs[runs.status == "FINISHED"]
     subsets = subsets_of(runs)
-    metrics = [TABLE_METRICS[0], *subsets, *TABLE_METRICS[1:]]
+    controlled = [metric for metric in CONTROL_METRICS if f"metrics.{metric}" in runs]
+    metrics = [TABLE_METRICS[0], *subsets, *TABLE_METRICS[1:-2], *controlled, *TABLE_METRICS[-2:]]
     numeric, shown = [], []
     for label in order:
         mine = runs.configuration == label

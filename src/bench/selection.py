@@ -1,7 +1,8 @@
 """Which runs a report is about, and how it names their configurations (bench.report).
 
 A report's target is a sweep id, a preset (its latest sweep) or an MLflow experiment (all its
-runs); parent runs and bench.evaluate's re-evaluations are never counted as runs. A run's
+runs); parent runs, bench.evaluate's re-evaluations and bench.control's runs are never counted as
+runs, but a training run carries the metrics of the latest FINISHED control run of its model. A run's
 configuration is what it was asked to do, less its seed: its label names the settings that vary
 ("num_gu=2", "afa", "afa, precision=bf16-mixed"), and contrasts name those labels' parts.
 """
@@ -20,8 +21,9 @@ CONTRASTS_TAG = "contrasts"  # on a sweep's parent run: its preset's report.cont
 
 @dataclass
 class Selection:
-    """The runs a report is about: `runs` has one row per training run (parent runs and
-    bench.evaluate's re-evaluations left out; `evaluations` counts the latter)."""
+    """The runs a report is about: `runs` has one row per training run (parent runs,
+    bench.evaluate's re-evaluations and bench.control's runs left out; `evaluations` and
+    `controls` count the latter two)."""
 
     name: str
     uri: str
@@ -31,6 +33,7 @@ class Selection:
     rebuilt_by: str = ""  # the bench.report command that wrote the report
     contrasts: list[str] | None = None
     evaluations: int = 0
+    controls: int = 0
 
 
 def column(frame: pd.DataFrame, name: str) -> pd.Series:
@@ -87,22 +90,30 @@ def select_runs(client, uri: str, target: str) -> Selection:
         return training_runs(Selection(
             name=target, uri=uri, runs=sweep, parent_id=parents.run_id.iloc[0] if len(parents) else None,
             command=column(parents, "tags.command").iloc[0] if len(parents) else None, contrasts=json.loads(declared) if declared else None,
-        ))  # fmt: skip
+        ), search(client, list(experiments.values()), "tags.controls_run LIKE '%'"))  # fmt: skip
     if target in experiments:
         runs = search(client, [experiments[target]])
         declared = set(column(runs, "params.report.contrasts")) - {"", "None"}  # the config's key, logged with every run
         contrasts = list(ast.literal_eval(declared.pop())) if len(declared) == 1 else None
-        return training_runs(Selection(name=target, uri=uri, runs=runs, contrasts=contrasts))
+        return training_runs(Selection(name=target, uri=uri, runs=runs, contrasts=contrasts), search(client, list(experiments.values()), "tags.controls_run LIKE '%'"))
     raise LookupError(f"{target!r} is no sweep id, preset with a sweep, or experiment at {uri} (experiments: {', '.join(experiments)})")
 
 
-def training_runs(selection: Selection) -> Selection:
-    """Leave out the parent run and bench.evaluate's runs (tag `evaluates_run`: a trained model
-    evaluated again, not another seed), counting the latter."""
+def training_runs(selection: Selection, controls: pd.DataFrame) -> Selection:
+    """Leave out the parent run, bench.evaluate's runs (tag `evaluates_run`: a trained model
+    evaluated again, not another seed) and bench.control's (tag `controls_run`), counting them;
+    each training run takes the `control/*` metrics of the latest FINISHED control run of it."""
     runs = selection.runs
-    evaluation = column(runs, "tags.evaluates_run") != ""
+    evaluation, control = column(runs, "tags.evaluates_run") != "", column(runs, "tags.controls_run") != ""
     selection.evaluations = int(evaluation.sum())
-    selection.runs = runs[(column(runs, "tags.sweep_parent") != "true") & ~evaluation].reset_index(drop=True)
+    runs = runs[(column(runs, "tags.sweep_parent") != "true") & ~evaluation & ~control].reset_index(drop=True)
+    if len(controls):
+        done = controls[controls.status == "FINISHED"].sort_values("start_time").drop_duplicates("tags.controls_run", keep="last")
+        done = done[done["tags.controls_run"].isin(runs.run_id)].set_index("tags.controls_run")
+        selection.controls = len(done)
+        for name in (name for name in done if name.startswith("metrics.control/")):
+            runs[name] = runs.run_id.map(done[name])
+    selection.runs = runs
     return selection
 
 
