@@ -109,7 +109,8 @@ def test_the_port_is_timed_in_turn_with_prednet_and_feeds_its_target(tmp_path):
     (target,) = [t for t in report["targets"] if t["target"] == "prednet_port_over_the_port"]
     assert target["value"] == row["ratio"]
     assert "## The port side by side" in (tmp_path / "perf.md").read_text()
-    assert str(port) not in json.dumps(report) and "--port PORT_DIR" in report["meta"]["command"]  # no local path in a report
+    assert str(tmp_path) not in json.dumps(report) and "--port PORT_DIR" in report["meta"]["command"]  # no local path in a report
+    assert "--out OUT_DIR" in report["meta"]["command"]
     empty = tmp_path / "empty"
     empty.mkdir()
     failed = main(["--sections", "port", "--port", str(empty), "--out", str(tmp_path)])

@@ -87,8 +87,9 @@ def main(argv: list[str] | None = None) -> dict | None:
 
     started = time.time()
     command = " ".join(sys.argv[1:] if argv is None else argv)
-    if args.port:
-        command = command.replace(args.port, "PORT_DIR")  # a committed report holds no local path
+    for path, name in ((args.port, "PORT_DIR"), (args.out, "OUT_DIR")):  # a committed report holds no local path
+        if path:
+            command = command.replace(path, name)
     report = {
         "meta": {
             "started": time.strftime("%Y-%m-%d %H:%M:%S %z", time.localtime(started)),
