@@ -74,3 +74,15 @@ def test_plateau_rule_matches_the_callback():
     callback = PlateauStopping(patience=3, min_delta=0.01)
     stops = [callback._evaluate_stopping_criteria(torch.tensor(loss))[0] for loss in losses]
     assert stops.index(True) == 6 and callback.plateaued
+
+
+def test_a_share_is_contrasted_by_its_paired_difference():
+    """control/success is a share: 0 is an ordinary value. A log ratio drops every seed where B
+    reached no goal (here two of three); the paired difference keeps them all."""
+    a = pd.Series([0.9, 1.0, 0.8], index=[0, 1, 2])
+    b = pd.Series([0.0, 0.1, 0.0], index=[0, 1, 2])
+    assert stats.paired(a, b).n == 1  # what a ratio would have left
+    result = stats.paired_difference(a, b)
+    assert result.n == 3 and result.a_higher == 3 and result.difference == pytest.approx(0.8667, abs=1e-4)
+    assert result.p == pytest.approx(scipy_stats.ttest_rel(a, b).pvalue) and result.p_exact == pytest.approx(0.25)
+    assert result.low < result.difference < result.high

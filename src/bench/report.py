@@ -33,7 +33,7 @@ from bench import report_plots
 from bench.render import to_html, to_markdown
 from bench.selection import Selection, column, labels, natural, select_runs, settings_of, swept_keys
 from bench.stats import Interval, interval
-from bench.verdicts import BASELINE, HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, stopping, trained
+from bench.verdicts import BASELINE, HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, stopping, success_contrasts, success_lines, trained
 
 TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
 SIGNED = ("test/psnr", "test/ssim")  # not errors, and may be negative: arithmetic means
@@ -138,7 +138,7 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
     failed = runs[runs.status != "FINISHED"]
     summary, shown = results(runs, settings, keys, order)
     pairs, unmatched = expand(selection.contrasts, order, finished)
-    scored = contrasts(finished, pairs)
+    scored, successes = contrasts(finished, pairs), success_contrasts(finished, pairs)
 
     blocks: list = [("h1", f"Report: {selection.name}"), ("list", overview(selection, runs, finished, failed))]
     blocks += [("h2", "What was swept"), ("list", [f"`{key}`: {', '.join(map(str, values))}" for key, values in swept_values(settings, runs, keys)])]
@@ -150,6 +150,8 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
         blocks += [("list", contrast_lines(scored) or ["No contrast had a seed in common."])]
         blocks += [("list", [f"`{spec}` matched no configuration" for spec in unmatched])] if unmatched else []
         blocks += [("table", contrast_table(scored))] if len(scored) else []
+        if len(successes):
+            blocks += [("h2", "Control contrasts, paired by seed"), ("p", SUCCESS_NOTE), ("list", success_lines(successes))]
         report_plots.plot_curves(histories, finished, order, folder / "curves.png")
         report_plots.plot_headline(finished, order, keys, HEADLINE, per_seed_baseline(finished), folder / "headline.png")
         if report_plots.plot_learning(histories, finished, order, folder / "learning.png"):
@@ -159,7 +161,7 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
         blocks += [("h2", "Closed loop, step by step (rollout mse_h)"), ("p", CLOSED_LOOP_NOTE), ("table", closed_loop_table(histories, finished, order))]
     blocks += [("h2", "Deviations from the papers"), ("p", DEVIATIONS_NOTE), deviations(runs)]
     blocks += [("h2", "Failed runs"), failures(failed, settings, keys)]
-    return blocks, {"results": per_run(runs, keys), "summary": summary, "contrasts": scored}
+    return blocks, {"results": per_run(runs, keys), "summary": summary, "contrasts": scored, **({"control_contrasts": successes} if len(successes) else {})}
 
 
 RESULTS_NOTE = (
@@ -188,6 +190,11 @@ LEARNING_NOTE = (
 CURVES_NOTE = (
     "Geometric mean over seeds with its 95% confidence band. Left: one-step error `test/mse_t` at each frame t "
     "(copy-last dashed). Right: closed-loop error `rollout/mse_h` at the h-th step after the context (h = 1 is one step ahead from true frames)."
+)
+SUCCESS_NOTE = (
+    "control/success (bench.control) is a share of episodes, where 0 and 1 are ordinary values, so its contrasts are the mean "
+    "paired difference A - B over seeds with its 95% t interval, the paired t-test's p adjusted by Holm over these contrasts, "
+    "and the exact sign-flip p (at least 2/2^n: 0.25 at 3 seeds)."
 )
 HEADLINE_NOTE = "Grey dots: single seeds. Bars: geometric mean and its 95% confidence interval. Dashed: copy-last."
 CLOSED_LOOP_NOTE = (

@@ -91,9 +91,41 @@ def paired(a: pd.Series, b: pd.Series) -> Contrast:
     return Contrast(n, math.exp(mean), math.exp(mean - half), math.exp(mean + half), p, sign_flip(logs), a_lower)
 
 
+@dataclass(frozen=True)
+class Difference:
+    """A - B of a share (control/success: 0 and 1 are ordinary values, so no log ratio) over the
+    seeds both have: the mean paired difference with its 95% t interval, the paired t-test, the
+    exact sign-flip test, and the seeds on which A is higher. `holm` as for Contrast."""
+
+    n: int
+    difference: float
+    low: float
+    high: float
+    p: float
+    p_exact: float
+    a_higher: int
+    holm: float = math.nan
+
+
+def paired_difference(a: pd.Series, b: pd.Series) -> Difference:
+    """Difference of `a` over `b`, two Series of one share indexed by seed."""
+    both = pd.concat([a.rename("a"), b.rename("b")], axis=1).dropna()
+    n, gaps = len(both), (both.a - both.b).to_numpy()
+    if n == 0:
+        return Difference(0, math.nan, math.nan, math.nan, math.nan, math.nan, 0)
+    mean, higher = float(gaps.mean()), int((gaps > 0).sum())
+    if n < 2:
+        return Difference(n, mean, math.nan, math.nan, math.nan, math.nan, higher)
+    spread = float(gaps.std(ddof=1))
+    if spread == 0:  # every seed the same gap: nothing to test it against (0: no difference)
+        return Difference(n, mean, mean, mean, 1.0 if mean == 0 else 0.0, sign_flip(gaps), higher)
+    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * spread / math.sqrt(n))
+    return Difference(n, mean, mean - half, mean + half, float(stats.ttest_1samp(gaps, 0.0).pvalue), sign_flip(gaps), higher)
+
+
 def sign_flip(logs: np.ndarray) -> float:
     """Exact two-sided p of the paired permutation test: every one of the 2^n sign patterns of the
-    log-ratios (scipy's permutation_test, one sample). Its smallest possible value is 2 / 2^n:
+    log-ratios, or of the differences (scipy's permutation_test, one sample). Its smallest possible value is 2 / 2^n:
     0.25 at n = 3, 0.0625 at n = 5."""
     return float(stats.permutation_test((logs,), np.mean, permutation_type="samples", n_resamples=np.inf).pvalue)
 

@@ -13,11 +13,12 @@ from pathlib import Path
 import pandas as pd
 
 from bench.selection import column
-from bench.stats import Contrast, holm, paired, plateau_at
+from bench.stats import Contrast, Difference, holm, paired, paired_difference, plateau_at
 
 HEADLINE = "test/mse"
 BASELINE = "baseline/copylast_mse"  # copy-last on the same test batches, logged by every run
 CONTRAST_METRICS = ["test/mse", "rollout/mse_closed", "cf/mse"]  # the headline metrics every contrast scores
+SUCCESS = "control/success"  # bench.control's share of goals reached: contrasts score its paired difference
 COPY_LAST = "copy-last"  # the reference in contrasts and tables
 ALPHA = 0.05
 
@@ -128,6 +129,32 @@ def contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFr
         for (a, b, result), adjusted in zip(scored, holm([result.p for _, _, result in scored])):
             rows.append({"A": a, "B": b, "metric": metric, **vars(result), "holm": adjusted})
     return pd.DataFrame(rows, columns=["A", "B", "metric", *Contrast.__dataclass_fields__])
+
+
+def success_contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFrame:
+    """One row per contrast of two controlled configurations: bench.stats.paired_difference of
+    control/success, Holm-adjusted over the pairs (copy-last has no control runs of its own here)."""
+    scored = []
+    for a, b in pairs:
+        if b != COPY_LAST and f"metrics.{SUCCESS}" in finished:
+            result = paired_difference(per_seed(finished[finished.configuration == a], SUCCESS), per_seed(finished[finished.configuration == b], SUCCESS))
+            scored += [(a, b, result)] if result.n else []
+    rows = [{"A": a, "B": b, **vars(result), "holm": adjusted} for (a, b, result), adjusted in zip(scored, holm([r.p for _, _, r in scored]))]
+    return pd.DataFrame(rows, columns=["A", "B", *Difference.__dataclass_fields__])
+
+
+def success_lines(table: pd.DataFrame) -> list[str]:
+    """One sentence per success contrast, from its table row alone."""
+    lines = []
+    for row in table.itertuples():
+        if math.isnan(row.holm):
+            verdict_text = f"cannot tell with {row.n} paired seed{'s' if row.n != 1 else ''}"
+        else:
+            verdict_text = f"**{row.A} {'higher' if row.difference > 0 else 'lower'}**" if row.holm < ALPHA else "no difference shown"
+        interval_text = "" if math.isnan(row.low) else f", 95% CI {row.low:+.2f} to {row.high:+.2f}"
+        test_text = "" if math.isnan(row.holm) else f", Holm p = {row.holm:.2g} (exact sign-flip p = {row.p_exact:.2g})"
+        lines.append(f"`{row.A}` / `{row.B}`: control/success {row.difference:+.2f}{interval_text}{test_text}, higher on {row.a_higher} of {row.n} seeds: {verdict_text}.")
+    return lines
 
 
 def verdict(row) -> str:
