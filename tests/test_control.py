@@ -5,9 +5,10 @@ plans from the tracking store as a run of its own."""
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
-from conftest import QUICK, run_cli
+from conftest import JOB_QUICK, QUICK, run_cli
 from mlflow import MlflowClient
 
 from bench.components import build
@@ -77,3 +78,22 @@ def test_a_push_episode_starts_where_its_policy_left_it_and_is_put_back(make_cfg
     result = act(episode, "random", None, CEM(4, 1, 2), world.action_space, 5, np.random.default_rng(0))
     assert len(result["actions"]) == 5 and result["distance"] != before  # it moved, then was put back
     assert torch.equal(simulator.observe(), episode.frames[-1]) and simulator.distance() == before
+
+
+def test_a_sweep_plans_with_each_jobs_model_once(workdir):
+    """hydra.callbacks.control (the control_comparison preset's) plans after each job; a rerun of
+    the sweep skips the trained runs and adds no control run; the sweep's report shows control/success."""
+    command = ["-m", "model=afa", "seed=0,1", *JOB_QUICK, "+hydra.callbacks.control._target_=bench.control.ControlEachJob",
+               "+hydra.callbacks.control.overrides=['plan.episodes=2','plan.samples=8','plan.elites=2']"]  # fmt: skip
+    first = run_cli(command, workdir)
+    assert first.returncode == 0, first.stderr[-3000:]
+    again = run_cli(command, workdir)
+    assert again.returncode == 0 and again.stdout.count("already has a FINISHED control run with this plan") == 2, again.stdout[-3000:]
+    client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")
+    everything = client.search_runs([client.get_experiment_by_name("bench").experiment_id])
+    controls = [run for run in everything if "controls_run" in run.data.tags]
+    trained = {run.info.run_id for run in everything if run.data.tags.get("sweep_job") is not None and "controls_run" not in run.data.tags}
+    assert len(controls) == 2 and {run.data.tags["controls_run"] for run in controls} == trained and len(trained) == 2
+    assert all(run.data.params["plan.episodes"] == "2" for run in controls)
+    reports = list(workdir.glob("reports/*/summary.csv"))  # one per sweep: the rerun's counts the reused runs
+    assert len(reports) == 2 and all("control/success_centre" in pd.read_csv(report).columns for report in reports)

@@ -26,16 +26,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from hydra.experimental.callback import Callback
 from omegaconf import OmegaConf
 
-from bench import figures
+from bench import figures, ranks
 from bench.app import config_dir
 from bench.components import build
 from bench.errors import ConfigError
 from bench.evaluate import load_logged, run_command
 from bench.planner import CEM, model_costs, simulator_costs
 from bench.provenance import source_tags
-from bench.tracking import log_config, log_results, where_to_view
+from bench.tracking import RetryingClient, config_hash, ensure_experiment, latest_run, log_config, log_results, where_to_view
 from data.control import ControlEpisode
 
 PLANNERS = ("model", "random", "oracle")
@@ -132,6 +133,31 @@ def first_of_each(done: list[dict]) -> list[tuple[int, dict]]:
     for index, result in enumerate(done):
         found.setdefault(result["success"], (index, result))
     return [found[key] for key in (True, False) if key in found]
+
+
+class ControlEachJob(Callback):
+    """A Hydra callback: after each job of a sweep, its run's model plans (`control`), unless a
+    FINISHED control run of that run with the same plan exists, so a rerun sweep adds none. Set by
+    `hydra.callbacks.control` (conf/experiment/control_comparison.yaml), with `overrides` of plan.*."""
+
+    def __init__(self, overrides: list[str] = ()):
+        self.overrides = list(overrides)
+
+    def on_job_end(self, config, job_return, **kwargs) -> None:
+        cfg = job_return.cfg  # the job's config without hydra's node, as the task saw it
+        if job_return.status.name != "COMPLETED" or not ranks.is_leader():
+            return
+        uri, plan = cfg.tracking.uri, plan_config(self.overrides)
+        client = RetryingClient(uri)
+        run = latest_run(client, ensure_experiment(uri, cfg.tracking.experiment), config_hash(cfg))
+        if run is None or run.info.status != "FINISHED":
+            return
+        wanted = {f"plan.{key}": str(value) for key, value in plan.items()}
+        done = client.search_runs([run.info.experiment_id], f"tags.controls_run = '{run.info.run_id}' and attributes.status = 'FINISHED'")
+        if any(wanted.items() <= other.data.params.items() for other in done):
+            print(f"control: run {run.info.run_id} already has a FINISHED control run with this plan", flush=True)
+            return
+        control(run.info.run_id, self.overrides, uri)
 
 
 def main(argv: list[str] | None = None) -> None:
