@@ -67,10 +67,11 @@ def test_a_logged_model_plans_as_a_run_of_its_own(workdir):
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error: 'plan.horizn=4': use plan.KEY=VALUE with a key of conf/plan/cem.yaml")
 
 
-def test_a_push_episode_starts_where_its_policy_left_it_and_is_put_back(make_cfg):
-    """The push world's episode stands at a push (its goal moves an object by GOAL_PUSH): the live
-    simulator renders the context's last frame, and a planner's episode restores it exactly."""
-    world = build("data", make_cfg(["data=push"]).data)
+@pytest.mark.parametrize("name", ["push", "linetracer"])
+def test_a_simulated_episode_starts_where_its_policy_left_it_and_is_put_back(make_cfg, name):
+    """A PyBullet world's episode (push: at a push, its goal moving an object by GOAL_PUSH): the
+    live simulator renders the context's last frame, and a planner's episode restores it exactly."""
+    world = build("data", make_cfg([f"data={name}"]).data)
     (episode,) = world.control_episodes(1, 2, 5, 0)
     simulator = episode.simulator
     assert torch.equal(simulator.observe(), episode.frames[-1]) and simulator.distance() > episode.tolerance

@@ -88,7 +88,7 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     datamodule = build("data", cfg.data)
     world = source.data.tags.get("data", "this world")
     if not hasattr(datamodule, "control_episodes"):
-        raise ConfigError(f"data={world} has no control episodes (data/control.py): bench.control runs on data=minimal and data=push")
+        raise ConfigError(f"data={world} has no control episodes: a world needs control_episodes() for bench.control (data/control.py; minimal, push and linetracer have them)")
     model.eval()
     episodes = datamodule.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed)
     cem, space = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing), datamodule.action_space

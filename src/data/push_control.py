@@ -16,7 +16,7 @@ import numpy as np
 import pybullet
 import torch
 
-from data.control import ControlEpisode
+from data.control import ControlEpisode, cut
 from data.push import EpisodeSettings, Pusher, Simulator, place
 
 GOAL_PUSH = 0.02  # m: an episode's goal moves some object by more than this
@@ -55,23 +55,19 @@ def control_episode(settings: EpisodeSettings, seed: Sequence[int], context: int
     policy = Pusher(things, settings.noise_std, settings.noise_corr, settings.switch_prob, policy_rng)
     sim = Simulator(settings.height, settings.width, settings.supersample)
     sim.reset(things, positions, yaws, tip)
-    frames, actions, objects, tips, states = [], [], [], [], []
+    recording = {"states": [], "frames": [], "actions": [], "objects": [], "tips": []}
     for _ in range(settings.length):
-        states.append(pybullet.saveState(physicsClientId=sim.client))
-        frames.append(sim.render())
-        objects.append(sim.positions())
-        tips.append(sim.tip())
-        actions.append(policy(sim.tip(), sim.positions()))
-        sim.step(actions[-1])
+        recording["states"].append(pybullet.saveState(physicsClientId=sim.client))
+        recording["frames"].append(sim.render())
+        recording["objects"].append(sim.positions())
+        recording["tips"].append(sim.tip())
+        recording["actions"].append(policy(sim.tip(), sim.positions()))
+        sim.step(recording["actions"][-1])
+    objects = recording["objects"]
     found = next((s for s in range(context - 1, settings.length - horizon)
                   if np.linalg.norm(objects[s + horizon] - objects[s], axis=1).max() > GOAL_PUSH), None)  # fmt: skip
     if found is None:
         pybullet.disconnect(sim.client)
         return None
-    pybullet.restoreState(states[found], physicsClientId=sim.client)
-    for state in states:
-        pybullet.removeState(state, physicsClientId=sim.client)
-    simulator = PushSimulator(sim, objects[found + horizon], tips[found + horizon])
-    window = torch.from_numpy(np.stack(frames[found - context + 1 : found + 1]))
-    past = torch.from_numpy(np.stack(actions[found - context + 1 : found]).astype(np.float32).reshape(context - 1, 2))
-    return ControlEpisode(simulator, window, past, torch.from_numpy(frames[found + horizon]), TOLERANCE)
+    window, past, goal = cut(sim.client, recording, found, context, horizon)
+    return ControlEpisode(PushSimulator(sim, objects[found + horizon], recording["tips"][found + horizon]), window, past, goal, TOLERANCE)
