@@ -62,18 +62,3 @@ class ControlEpisode:
     goal: torch.Tensor  # [C, H, W]: the frame `horizon` steps after the context's last
     tolerance: float  # success: simulator.distance() <= tolerance
 
-
-def cut(client: int, recording: dict[str, list], found: int, context: int, horizon: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A PyBullet world's played episode (`recording`: per step its saved `states`, `frames` and
-    `actions`) cut at step `found`: the simulator restored to it, the other states freed; returns
-    the context frames x_{found-c+1}..x_found, the actions between them and the goal frame
-    x_{found+horizon}."""
-    import pybullet  # only the simulated worlds need it
-
-    pybullet.restoreState(recording["states"][found], physicsClientId=client)
-    for state in recording["states"]:
-        pybullet.removeState(state, physicsClientId=client)
-    frames = recording["frames"]
-    window = torch.from_numpy(np.stack(frames[found - context + 1 : found + 1]))
-    past = np.asarray(recording["actions"][found - context + 1 : found], dtype=np.float32).reshape(context - 1, -1)
-    return window, torch.from_numpy(past), torch.from_numpy(frames[found + horizon])

@@ -21,6 +21,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import pybullet
 import torch
 from tqdm import tqdm
 
@@ -188,3 +189,36 @@ class EpisodeDataModule(SequenceDataModule):
                 log.info("%s %s: loaded %s/%s.pt", self.world, split, self.cache_dir, name)
         self.episode_data[split] = tensors
         return windows(tensors, self.seq_len, self.stride)
+
+
+class BulletSimulator:
+    """A PyBullet world as a control Simulator (data/control.py): acts through the world's own
+    `step`, saves and restores PyBullet's in-memory states; a world adds `observe` and `distance`."""
+
+    def __init__(self, sim):
+        self.sim = sim
+
+    def act(self, action: torch.Tensor) -> None:
+        self.sim.step(action.numpy())
+
+    def save(self) -> int:
+        return pybullet.saveState(physicsClientId=self.sim.client)
+
+    def restore(self, saved: int) -> None:
+        """Back to `saved`, which is then freed: each saved state is restored once."""
+        pybullet.restoreState(saved, physicsClientId=self.sim.client)
+        pybullet.removeState(saved, physicsClientId=self.sim.client)
+
+
+def cut(client: int, recording: dict[str, list], found: int, context: int, horizon: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A PyBullet world's played episode (`recording`: per step its saved `states`, `frames` and
+    `actions`) cut at step `found`: the simulator restored to it, the other states freed; returns
+    the context frames x_{found-c+1}..x_found, the actions between them and the goal frame
+    x_{found+horizon}."""
+    pybullet.restoreState(recording["states"][found], physicsClientId=client)
+    for state in recording["states"]:
+        pybullet.removeState(state, physicsClientId=client)
+    frames = recording["frames"]
+    window = torch.from_numpy(np.stack(frames[found - context + 1 : found + 1]))
+    past = np.asarray(recording["actions"][found - context + 1 : found], dtype=np.float32).reshape(context - 1, -1)
+    return window, torch.from_numpy(past), torch.from_numpy(frames[found + horizon])

@@ -17,30 +17,21 @@ import numpy as np
 import pybullet
 import torch
 
-from data.control import ControlEpisode, cut
+from data.control import ControlEpisode
+from data.episodes import BulletSimulator, cut
 from data.linetracer import SETTLE_STEPS, Driver, EpisodeSettings, Simulator, Track
 
 TOLERANCE = 0.5  # cm
 YAW_TOLERANCE = 3.0  # degrees
 
 
-class LineTracerSimulator:
+class LineTracerSimulator(BulletSimulator):
     def __init__(self, sim: Simulator, goal: np.ndarray):
-        self.sim, self.goal = sim, goal  # goal: x, y (m), yaw (rad)
-
-    def act(self, action: torch.Tensor) -> None:
-        self.sim.step(action.numpy())
+        super().__init__(sim)
+        self.goal = goal  # x, y (m), yaw (rad)
 
     def observe(self) -> torch.Tensor:
         return torch.from_numpy(self.sim.render())[None]
-
-    def save(self) -> int:
-        return pybullet.saveState(physicsClientId=self.sim.client)
-
-    def restore(self, saved: int) -> None:
-        """Back to `saved`, which is then freed: each saved state is restored once."""
-        pybullet.restoreState(saved, physicsClientId=self.sim.client)
-        pybullet.removeState(saved, physicsClientId=self.sim.client)
 
     def distance(self) -> float:
         """cm: the larger of the position error and the heading error scaled so that YAW_TOLERANCE counts as TOLERANCE."""

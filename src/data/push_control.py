@@ -16,30 +16,21 @@ import numpy as np
 import pybullet
 import torch
 
-from data.control import ControlEpisode, cut
+from data.control import ControlEpisode
+from data.episodes import BulletSimulator, cut
 from data.push import EpisodeSettings, Pusher, Simulator, place
 
 GOAL_PUSH = 0.02  # m: an episode's goal moves some object by more than this
 TOLERANCE = 1.0  # cm
 
 
-class PushSimulator:
+class PushSimulator(BulletSimulator):
     def __init__(self, sim: Simulator, goal_positions: np.ndarray, goal_tip: np.ndarray):
-        self.sim, self.goal_positions, self.goal_tip = sim, goal_positions, goal_tip
-
-    def act(self, action: torch.Tensor) -> None:
-        self.sim.step(action.numpy())
+        super().__init__(sim)
+        self.goal_positions, self.goal_tip = goal_positions, goal_tip
 
     def observe(self) -> torch.Tensor:
         return torch.from_numpy(self.sim.render())
-
-    def save(self) -> int:
-        return pybullet.saveState(physicsClientId=self.sim.client)
-
-    def restore(self, saved: int) -> None:
-        """Back to `saved`, which is then freed: each saved state is restored once."""
-        pybullet.restoreState(saved, physicsClientId=self.sim.client)
-        pybullet.removeState(saved, physicsClientId=self.sim.client)
 
     def distance(self) -> float:
         """cm: the largest distance of the tip or an object from its goal position."""
