@@ -247,5 +247,6 @@ def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
     assert "Control: 6 of the runs' models planned" in markdown and "| control/success " in markdown
     assert "| 0.9 ± 0.25 " in markdown.replace("  ", " ")  # afa's row: the arithmetic mean of a share
     assert "`afa` / `prednet`: control/success +0.65, 95% CI" in markdown and "higher on 3 of 3 seeds" in markdown
+    assert "Spearman's rank correlation" not in markdown  # two configurations: no rank to speak of
     (row,) = pd.read_csv(folder / "control_contrasts.csv").itertuples()
     assert (row.A, row.B, row.n) == ("afa", "prednet", 3) and row.difference == pytest.approx(0.65)

@@ -86,3 +86,12 @@ def test_a_share_is_contrasted_by_its_paired_difference():
     assert result.n == 3 and result.a_higher == 3 and result.difference == pytest.approx(0.8667, abs=1e-4)
     assert result.p == pytest.approx(scipy_stats.ttest_rel(a, b).pvalue) and result.p_exact == pytest.approx(0.25)
     assert result.low < result.difference < result.high
+
+
+def test_rank_correlation_of_error_and_success_across_configurations():
+    """Spearman across configurations' centres; fewer than 3 with both metrics: nothing said."""
+    from bench.verdicts import rank_line
+
+    summary = pd.DataFrame({"test/mse_centre": [0.001, 0.002, 0.004, 0.02], "control/success_centre": [0.9, 0.5, 0.3, float("nan")]})
+    assert "Across the 3 controlled configurations" in rank_line(summary) and "rho = -1.00" in rank_line(summary)
+    assert rank_line(summary.iloc[1:]) is None and rank_line(summary[["test/mse_centre"]]) is None

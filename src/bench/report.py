@@ -33,7 +33,7 @@ from bench import report_plots
 from bench.render import to_html, to_markdown
 from bench.selection import Selection, column, labels, natural, select_runs, settings_of, swept_keys
 from bench.stats import Interval, interval
-from bench.verdicts import BASELINE, HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, stopping, success_contrasts, success_lines, trained
+from bench.verdicts import BASELINE, HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines, trained
 
 TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
 SIGNED = ("test/psnr", "test/ssim")  # not errors, and may be negative: arithmetic means
@@ -150,8 +150,9 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
         blocks += [("list", contrast_lines(scored) or ["No contrast had a seed in common."])]
         blocks += [("list", [f"`{spec}` matched no configuration" for spec in unmatched])] if unmatched else []
         blocks += [("table", contrast_table(scored))] if len(scored) else []
-        if len(successes):
-            blocks += [("h2", "Control contrasts, paired by seed"), ("p", SUCCESS_NOTE), ("list", success_lines(successes))]
+        ranked = rank_line(summary)
+        if len(successes) or ranked:
+            blocks += [("h2", "Control: goals reached (bench.control)"), ("p", SUCCESS_NOTE), ("list", [*([ranked] if ranked else []), *success_lines(successes)])]
         report_plots.plot_curves(histories, finished, order, folder / "curves.png")
         report_plots.plot_headline(finished, order, keys, HEADLINE, per_seed_baseline(finished), folder / "headline.png")
         if report_plots.plot_learning(histories, finished, order, folder / "learning.png"):

@@ -157,6 +157,19 @@ def success_lines(table: pd.DataFrame) -> list[str]:
     return lines
 
 
+def rank_line(summary: pd.DataFrame) -> str | None:
+    """Spearman's rank correlation across configurations between the headline error and
+    control/success (each configuration's centre over seeds), where at least 3 have both."""
+    from scipy.stats import spearmanr
+
+    both = summary[[f"{HEADLINE}_centre", f"{SUCCESS}_centre"]].dropna() if f"{SUCCESS}_centre" in summary else pd.DataFrame()
+    if len(both) < 3:
+        return None
+    rho, p = spearmanr(both.iloc[:, 0], both.iloc[:, 1])
+    return (f"Across the {len(both)} controlled configurations, Spearman's rank correlation between {HEADLINE} and {SUCCESS} is "
+            f"rho = {rho:.2f} (p = {p:.2g}; negative: a lower error goes with more goals reached).")  # fmt: skip
+
+
 def verdict(row) -> str:
     if row.n < 2 or math.isnan(row.holm):
         return f"cannot tell with {row.n} paired seed{'s' if row.n != 1 else ''}"
