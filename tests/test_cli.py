@@ -215,7 +215,7 @@ def test_unreachable_server_answers_within_30_s(make_cfg):
     "args, line",
     [
         (["model.mlp_hidden=0"], "error: model.mlp_hidden=0 is invalid: use 1 or more hidden units (the paper uses 4)"),
-        (["+experiment=nope"], "error: experiment=nope: no such preset in conf/experiment/; choose one of: gu_ablation,"),
+        (["+experiment=nope"], "error: experiment=nope: no such preset in conf/experiment/; choose one of: control_comparison, gu_ablation,"),
         (["seed=abc"], "error: seed='abc' is invalid: use a whole number from 0 to 4294967295, e.g. seed=0"),
         (["threads=0"], "error: threads=0 is invalid: use a whole number of torch threads (1 or more)"),
         (["force=maybe"], "error: force='maybe' is invalid: use force=true"),
