@@ -95,3 +95,15 @@ def test_rank_correlation_of_error_and_success_across_configurations():
     summary = pd.DataFrame({"test/mse_centre": [0.001, 0.002, 0.004, 0.02], "control/success_centre": [0.9, 0.5, 0.3, float("nan")]})
     assert "Across the 3 controlled configurations" in rank_line(summary) and "rho = -1.00" in rank_line(summary)
     assert rank_line(summary.iloc[1:]) is None and rank_line(summary[["test/mse_centre"]]) is None
+
+
+def test_a_cut_interval_is_printed_as_its_range():
+    """An error that is exactly 0 on one seed falls back to the arithmetic interval, cut at 0; printed
+    as centre ± half its range it read 0.0067 ± 0.018 for these three, whose low end is below zero."""
+    from bench.report import cell
+
+    cut = stats.interval([0.0, 0.0001, 0.02])
+    text = cell("test/mse", cut)
+    assert text == f"{cut.centre:.4g} (0–{cut.high:.3g})"
+    assert "±" not in text
+    assert "±" in cell("test/psnr", stats.interval([30.0, 31.0, 33.0], log_scale=False))

@@ -113,14 +113,16 @@ def over_seeds(metric: str, values) -> Interval:
 
 
 def cell(metric: str, centre: Interval) -> str:
-    """A configuration's value: geometric mean and 95% CI for errors, mean ± half-width otherwise."""
+    """A configuration's value: the centre and its 95% CI as a range where the interval is not
+    symmetric (errors: geometric, or cut at 0), mean ± half-width otherwise (PSNR, SSIM)."""
     if math.isnan(centre.centre):
         return "—"
     if metric == "params":
         return f"{centre.centre:,.0f}"
     if math.isnan(centre.low):
         return f"{centre.centre:.4g}"
-    if centre.geometric:
+    if centre.geometric or not math.isclose(centre.centre - centre.low, centre.high - centre.centre):
+        # On the log scale, or cut at 0: not centre ± a half-width, whose low end would read below zero
         return f"{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g})"
     return f"{centre.centre:.4g} ± {(centre.high - centre.low) / 2:.2g}"
 
@@ -168,7 +170,7 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
 RESULTS_NOTE = (
     "Errors (MSE, MAE, rollout, cf/mse, cf/sensitivity): geometric mean over seeds with its 95% confidence interval "
     "(t interval of the mean log error, so it never goes below zero); where a value is 0 (an action-blind model's "
-    "cf/sensitivity), the arithmetic mean with its t interval, cut at 0. PSNR and SSIM: mean ± 95% half-width. "
+    "cf/sensitivity), the arithmetic mean with its t interval, cut at 0 (printed as a range). PSNR and SSIM: mean ± 95% half-width. "
     "n = seeds that finished; `at budget` counts runs that ended on their step or epoch budget still improving. "
     "Lower is better for MSE, higher for PSNR and SSIM; per-pixel means over t ≥ 1. The copy-last row is "
     "`baseline/copylast_mse` (x̂_t = x_{t−1} on the same test batches), one value per seed; beside a subset's "
