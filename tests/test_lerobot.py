@@ -1,0 +1,230 @@
+"""LeRobotDataset v3.0 in and out: `python -m bench.export` writes a generated world in the format,
+`data=lerobot` reads it back (and any dataset in it), within the video codec's loss."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from bench.app import prepare
+from bench.errors import ConfigError
+from bench.export import main as export_main
+from conftest import run_cli
+from data import lerobot_format
+from data.lerobot import LeRobotDataModule
+from data.minimal import MinimalDataModule
+from data.push import PushDataModule
+
+PUSH = {"episodes": {"train": 3, "val": 1, "test": 1}, "episode_length": 12, "stride": 1, "supersample": 1, "workers": 1}
+MINIMAL = {"height": 8, "width": 12, "seq_len": 10, "batch_size": 8, "num_sequences": {"train": 24, "val": 8, "test": 8}}
+
+
+def dotlist(settings: dict) -> list[str]:
+    return [f"data.{key}={json.dumps(value).replace(chr(34), '')}" for key, value in settings.items()]
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """The push and minimal worlds exported (data caches in the same scratch folder)."""
+    folder = tmp_path_factory.mktemp("lerobot")
+    cache = str(folder / "cache")
+    export_main(["data=push", *dotlist(PUSH), f"data.cache_dir={cache}", "--out", str(folder / "push")])
+    export_main(["data=minimal", *dotlist(MINIMAL), "--out", str(folder / "minimal")])
+    return folder
+
+
+def test_the_export_is_a_lerobot_v3_dataset(exported):
+    """What lerobot's reader looks up: info.json's version, features and path templates; the
+    vectors as fixed-size lists; tasks with the task as pandas' index; each episode's rows and
+    video span."""
+    root = exported / "push"
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 10 and info["total_episodes"] == 5 and info["total_frames"] == 60
+    assert info["splits"] == {"train": "0:3", "val": "3:4", "test": "4:5"}
+    assert info["features"]["observation.image"]["shape"] == [32, 32, 3] and info["features"]["observation.image"]["dtype"] == "video"
+    assert {"action", "observation.tip", "timestamp", "frame_index", "episode_index", "index", "task_index"} <= set(info["features"])
+    schema = pq.read_schema(root / "data" / "chunk-000" / "file-000.parquet")
+    action = schema.field("action").type  # Hugging Face datasets' Sequence(length=2): a fixed-size list
+    assert pa.types.is_fixed_size_list(action) and action.list_size == 2 and action.value_type == pa.float32() and schema.field("index").type == pa.int64()
+    tasks = pd.read_parquet(root / "meta" / "tasks.parquet")
+    assert tasks.index.name == "task" and tasks.loc["bench world push", "task_index"] == 0
+    episodes = pd.read_parquet(root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    assert episodes["dataset_from_index"].tolist() == [0, 12, 24, 36, 48]
+    assert episodes["videos/observation.image/from_timestamp"].tolist() == pytest.approx([0.0, 1.2, 2.4, 3.6, 4.8])
+    stats = json.loads((root / "meta" / "stats.json").read_text())
+    assert len(stats["action"]["mean"]) == 2 and np.array(stats["observation.image"]["mean"]).shape == (3, 1, 1)
+
+
+def test_the_round_trip_keeps_actions_exactly_and_frames_within_the_codec(exported):
+    """Read back on the world's own splits: the same windows, the actions bit for bit, the push
+    world's colour frames within 3/255 (8-bit quantisation, then RGB to YUV 4:4:4 and back), the
+    minimal world's 0/1 frames exactly."""
+    world = PushDataModule(**PUSH, cache_dir=str(exported / "cache"))
+    world.setup()
+    back = LeRobotDataModule(str(exported / "push"), action_norm="none", stride=1, cache_dir=str(exported / "cache"))
+    back.setup()
+    minimal = MinimalDataModule(**MINIMAL)
+    minimal.setup()
+    grey = LeRobotDataModule(str(exported / "minimal"), action_norm="none", channels=1, height=8, width=12, stride=1, batch_size=8, cache_dir=str(exported / "cache"))
+    grey.setup()
+    for split in ("train", "val", "test"):
+        assert torch.equal(back.splits[split]["actions"], world.splits[split]["actions"])
+        error = (back.splits[split]["frames"] - world.splits[split]["frames"]).abs()
+        assert error.max() <= 3 / 255 and error.mean() < 1 / 255
+        assert torch.equal(grey.splits[split]["frames"], minimal.splits[split]["frames"])
+        assert torch.equal(grey.splits[split]["actions"], minimal.splits[split]["actions"])
+    assert "cf_frames" not in back.splits["test"] and back.subsets == ()
+
+
+def synthetic(root, lengths=(9, 6, 12, 7, 8), actions=3):
+    """A dataset whose frame value is its episode (row 0) and frame index (row 1), so a window's
+    frames say where they came from; the action of frame i of episode e is (e, i, ...)."""
+    episodes = []
+    for e, length in enumerate(lengths):
+        frames = np.zeros((length, 3, 4, 4), np.uint8)
+        frames[:, :, :2] = 20 * e
+        frames[:, :, 2:] = (20 * np.arange(length))[:, None, None, None]
+        episodes.append({"frames": frames, "action": np.stack([np.full(length, e), np.arange(length), *[np.zeros(length)] * (actions - 2)], 1).astype(np.float32)})
+    return lerobot_format.write(root, episodes, fps=5, camera="observation.images.top", task="t", splits={"train": f"0:{len(lengths)}"})
+
+
+def test_windows_stay_inside_an_episode_and_seeded_splits_are_disjoint(tmp_path):
+    root = synthetic(tmp_path / "ds")
+    settings = dict(height=4, width=4, seq_len=3, frame_stride=2, stride=1, batch_size=1, action_norm="none", cache_dir=str(tmp_path / "cache"))
+    data = LeRobotDataModule(str(root), **settings)
+    data.setup()
+    chosen = [data.split_episodes[s] for s in ("train", "val", "test")]
+    assert sorted(sum(chosen, [])) == [0, 1, 2, 3, 4] and all(chosen)  # the info's splits name train only: seeded
+    for split in ("train", "val", "test"):
+        frames, actions = data.splits[split]["frames"] * 255, data.splits[split]["actions"]
+        episode = (frames[:, :, 0, 0, 0] / 20).round()  # [W, T] (the codec may move a value by 1/255)
+        index = (frames[:, :, 0, 3, 0] / 20).round()
+        assert (episode == episode[:, :1]).all()  # never across an episode's end
+        assert torch.equal(index[:, 1:] - index[:, :-1], torch.full_like(index[:, 1:], 2))  # frame_stride apart
+        assert set(episode[:, 0].int().tolist()) == set(data.split_episodes[split])
+        # a step's action: the 2 recorded actions from x_t to x_{t+2}, (e, i, 0) then (e, i + 1, 0)
+        assert actions.shape[-1] == 6 and torch.equal(actions[:, 0, 1], index[:, 0]) and torch.equal(actions[:, 0, 4], index[:, 0] + 1)
+    again = LeRobotDataModule(str(root), **settings)
+    assert again.split_episodes == data.split_episodes
+    other = LeRobotDataModule(str(root), **settings | {"seed": 1})
+    assert other.split_episodes != data.split_episodes
+
+
+def test_the_decoded_frames_are_cached_and_a_changed_dataset_misses(tmp_path, monkeypatch):
+    root = synthetic(tmp_path / "ds")
+    settings = dict(height=4, width=4, seq_len=3, stride=1, batch_size=1, cache_dir=str(tmp_path / "cache"))
+    LeRobotDataModule(str(root), **settings).setup()
+
+    def no_decoding(*args):
+        raise AssertionError("decoded again")
+
+    monkeypatch.setattr("data.lerobot.decode_camera", no_decoding)
+    LeRobotDataModule(str(root), **settings).setup()  # from the cache
+    stats = json.loads((root / "meta" / "stats.json").read_text())
+    (root / "meta" / "stats.json").write_text(json.dumps(stats | {"note": "edited"}))
+    with pytest.raises(AssertionError, match="decoded again"):
+        LeRobotDataModule(str(root), **settings).setup()
+
+
+def test_actions_are_normalised_by_the_dataset_stats(tmp_path):
+    root = synthetic(tmp_path / "ds")
+    data = LeRobotDataModule(str(root), height=4, width=4, seq_len=3, stride=1, batch_size=1, cache_dir=str(tmp_path / "cache"))
+    data.setup()
+    stats = json.loads((root / "meta" / "stats.json").read_text())["action"]
+    raw = LeRobotDataModule(str(root), height=4, width=4, seq_len=3, stride=1, batch_size=1, action_norm="none", cache_dir=str(tmp_path / "cache"))
+    raw.setup()
+    std = torch.tensor(stats["std"]).where(torch.tensor(stats["std"]) > 0, torch.tensor(1.0))
+    assert torch.allclose(data.splits["train"]["actions"], (raw.splits["train"]["actions"] - torch.tensor(stats["mean"])) / std)
+
+
+@pytest.fixture
+def recorded(tmp_path):
+    """A synthetic dataset with two cameras and a non-vector feature."""
+    root = synthetic(tmp_path / "ds")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["features"]["observation.images.wrist"] = info["features"]["observation.images.top"]
+    info["features"]["observation.label"] = {"dtype": "string", "shape": [1], "names": None}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    return root
+
+
+BAD = [
+    ({"data.root": "{tmp}/nowhere"}, "data.root='{tmp}/nowhere' is not a folder: give the folder of a LeRobotDataset"),
+    ({"data.root": "{tmp}"}, "data.root='{tmp}' is not a LeRobotDataset: it has no meta/info.json"),
+    ({}, "data.camera is not set and the dataset has 2 cameras: set data.camera to one of observation.images.top, observation.images.wrist"),
+    ({"data.camera": "observation.images.side"}, "data.camera='observation.images.side' is not a camera of this dataset: use one of observation.images.top, observation.images.wrist"),
+    ({"data.camera": "observation.images.top", "data.action_key": "observation.label"}, "data.action_key='observation.label' is a string of shape [1], not a vector: name a float feature"),
+    ({"data.camera": "observation.images.top", "data.action_key": "effort"}, "data.action_key='effort' is not a feature of this dataset: use one of action"),
+    ({"data.camera": "observation.images.top", "data.seq_len": 3, "data.batch_size": 64}, "data.batch_size=64 is more than the 5 training windows of 3 episodes: lower data.batch_size or data.stride"),
+    ({"data.camera": "observation.images.top", "data.seq_len": 8}, "data.seq_len=8 is longer than 2 of the 5 episodes (a window of frames 1 apart covers 8 recorded frames; the shortest episode has 6): lower data.seq_len or data.frame_stride"),
+]
+
+
+@pytest.mark.parametrize("overrides, message", BAD, ids=[m.split(" ")[0] for _, m in BAD])
+def test_bad_input_names_the_key_and_the_fix(workdir, make_cfg, recorded, overrides, message):
+    settings = {"data.root": str(recorded), "data.batch_size": 1, "data.seq_len": 5, **{k: v.format(tmp=workdir) for k, v in overrides.items() if isinstance(v, str)}}
+    settings |= {k: v for k, v in overrides.items() if not isinstance(v, str)}
+    with pytest.raises(ConfigError) as error:
+        prepare(make_cfg(["data=lerobot", "model.height=4", *[f"{k}={v}" for k, v in settings.items()]]))
+    assert str(error.value) == message.format(tmp=workdir) or str(error.value).startswith(message.format(tmp=workdir)), str(error.value)
+    assert "\n" not in str(error.value)
+
+
+def test_a_run_on_a_recorded_dataset_logs_it_and_no_cf_metrics(workdir, exported):
+    """`python -m bench data=lerobot` end to end: trained, tested, the dataset as a local MLflow
+    input with its content hash; no cf metric (recorded data has no counterfactual future);
+    bench.control says the world has no control episodes."""
+    from mlflow import MlflowClient
+
+    args = ["model=afa", "data=lerobot", f"data.root={exported / 'push'}", "data.action_norm=none", f"data.cache_dir={exported / 'cache'}",
+            "data.stride=1", "data.batch_size=2", "trainer.max_steps=2", "trainer.limit_val_batches=1", "trainer.enable_progress_bar=false", "threads=1"]  # fmt: skip
+    result = run_cli(args, workdir, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")
+    (run,) = client.search_runs([client.get_experiment_by_name("bench").experiment_id])
+    assert run.info.status == "FINISHED" and "test/mse" in run.data.metrics
+    assert not [key for key in run.data.metrics if key.startswith("cf/")]
+    (test,) = [i.dataset for i in run.inputs.dataset_inputs if i.tags[0].value == "test"]
+    source = json.loads(test.source)
+    assert test.source_type == "local" and source["episodes"] == 5 and source["fps"] == 10 and len(source["content_hash"]) == 16
+    control = run_cli([run.info.run_id], workdir, timeout=300, module="bench.control")
+    assert control.returncode == 2 and control.stderr.strip().splitlines()[-1].startswith("error: data=lerobot has no control episodes")
+
+
+def test_export_refuses_an_existing_folder_and_a_recorded_world(workdir, capsys):
+    (workdir / "taken").mkdir()
+    for args, line in [
+        (["data=minimal", "--out", "taken"], "error: --out 'taken' exists: give a new folder"),
+        (["data=lerobot", "--out", "new"], "error: data=lerobot is already a LeRobotDataset"),
+        (["model=afa", "--out", "new"], "error: 'model=afa': bench.export takes data=NAME, data.KEY=VALUE and seed=N only"),
+    ]:
+        with pytest.raises(SystemExit) as exit_code:
+            export_main(args)
+        assert exit_code.value.code == 2 and capsys.readouterr().err.startswith(line)
+    assert sorted(path.name for path in workdir.iterdir()) == ["taken"]
+
+
+def test_a_dataset_written_by_lerobot_reads_back(tmp_path):
+    """Where lerobot installs (it pins torch < 2.12, so not beside this project's torch): a dataset
+    written by its own writer, read by data=lerobot; and an export read by LeRobotDataset."""
+    lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+    features = {
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+        "observation.images.cam": {"dtype": "video", "shape": (16, 16, 3), "names": ["height", "width", "channels"]},
+    }
+    dataset = lerobot_dataset.LeRobotDataset.create(repo_id="local/test", fps=10, features=features, root=tmp_path / "ds", use_videos=True)
+    for episode in range(3):
+        for i in range(6):
+            dataset.add_frame({"action": np.array([episode, i], np.float32), "observation.images.cam": np.full((16, 16, 3), 40 * i, np.uint8), "task": "t"})
+        dataset.save_episode()
+    dataset.finalize()
+    data = LeRobotDataModule(str(tmp_path / "ds"), height=16, width=16, seq_len=3, stride=1, batch_size=1, action_norm="none", cache_dir=str(tmp_path / "cache"))
+    data.setup()
+    frames = data.splits["train"]["frames"][:, :, 0].mean((-1, -2)) * 255 / 40
+    assert torch.allclose(frames, data.splits["train"]["actions"][:, :, 1], atol=0.2)
