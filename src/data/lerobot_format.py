@@ -132,7 +132,7 @@ def decode_camera(recording: Recording, camera: str, height: int, width: int, ch
             small.append(resize(torch.stack(batch).permute(0, 3, 1, 2), height, width, channels))
         times = np.array(times)
         wanted = rows.episode_index.map(episodes[prefix + "from_timestamp"]).to_numpy() + rows.timestamp.to_numpy(np.float64)
-        nearest = np.abs(times[None, :] - wanted[:, None]).argmin(axis=1) if len(times) else np.zeros(len(wanted), int)
+        nearest = nearest_frames(times, wanted)
         off = np.abs(times[nearest] - wanted) if len(times) else np.full(len(wanted), np.inf)
         if (off > TOLERANCE_S).any():
             worst = int(off.argmax())
@@ -142,6 +142,17 @@ def decode_camera(recording: Recording, camera: str, height: int, width: int, ch
             )
         out[torch.tensor(rows.index.to_numpy())] = torch.cat(small)[torch.tensor(nearest)]
     return out
+
+
+def nearest_frames(times: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """For each wanted time, the index of the decoded frame nearest to it (0 if none was decoded)."""
+    if len(times) < 2:
+        return np.zeros(len(wanted), int)
+    order = np.argsort(times, kind="stable")
+    ordered = times[order]
+    right = np.searchsorted(ordered, wanted).clip(1, len(ordered) - 1)
+    left = right - 1
+    return order[np.where(wanted - ordered[left] <= ordered[right] - wanted, left, right)]
 
 
 def resize(pixels: torch.Tensor, height: int, width: int, channels: int) -> torch.Tensor:
