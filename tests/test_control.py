@@ -98,3 +98,18 @@ def test_a_sweep_plans_with_each_jobs_model_once(workdir):
     assert all(run.data.params["plan.episodes"] == "2" for run in controls)
     reports = list(workdir.glob("reports/*/summary.csv"))  # one per sweep: the rerun's counts the reused runs
     assert len(reports) == 2 and all("control/success_centre" in pd.read_csv(report).columns for report in reports)
+
+
+def test_a_plan_is_chosen_on_val_episodes_and_scored_on_test(minimal):
+    """plan.split=val draws its episodes from the validation part of sequence space, test from the
+    test part (two other draws: in a world this small a few episodes coincide in start, first move
+    and goal); any other split is refused."""
+    def draw(split):
+        return [(tuple(e.frames.flatten().tolist()), tuple(e.goal.flatten().tolist())) for e in minimal.control_episodes(30, 2, 5, 0, split)]
+
+    val, test = draw("val"), draw("test")
+    assert sum(a == b for a, b in zip(val, test)) < 5 and len(set(val) & set(test)) < 10
+    assert draw("test") == test  # the same episodes for every planner and every rerun
+    assert plan_config(["plan.split=val"]).split == "val"
+    with pytest.raises(ValueError, match=r"^plan.split='train' is invalid: use val \(to choose the plan's settings\) or test"):
+        plan_config(["plan.split=train"])

@@ -53,6 +53,8 @@ def plan_config(overrides: list[str]):
     for key in ("episodes", "context", "horizon", "samples", "iterations", "elites"):
         if not isinstance(plan[key], int) or plan[key] < 1:
             raise ConfigError(f"plan.{key}={plan[key]!r} is invalid: use a whole number, 1 or more")
+    if plan.split not in ("val", "test"):
+        raise ConfigError(f"plan.split={plan.split!r} is invalid: use val (to choose the plan's settings) or test (the final numbers)")
     if plan.elites > plan.samples:
         raise ConfigError(f"plan.elites={plan.elites} is more than plan.samples={plan.samples}: keep at most as many elites as samples")
     return plan
@@ -90,7 +92,7 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     if not hasattr(datamodule, "control_episodes"):
         raise ConfigError(f"data={world} has no control episodes: a world needs control_episodes() for bench.control (data/control.py; minimal, push and linetracer have them)")
     model.eval()
-    episodes = datamodule.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed)
+    episodes = datamodule.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed, plan.split)
     cem, space = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing), datamodule.action_space
     results = {planner: [] for planner in PLANNERS}
     for index, episode in enumerate(episodes):

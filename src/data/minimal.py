@@ -156,13 +156,13 @@ class MinimalDataModule(SequenceDataModule):
 
     distance_unit = "cells"  # control: Manhattan distance on the wrapping grid
 
-    def control_episodes(self, count: int, context: int, horizon: int, seed: int) -> list[ControlEpisode]:
-        """`count` sequences of the test part of sequence space (drawn from `seed`), cut after
+    def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> list[ControlEpisode]:
+        """`count` sequences of the `split` part of sequence space (drawn from `seed`), cut after
         `context` frames; the goal is the object where the sequence's own actions put it `horizon`
         steps later, and success is reaching its cell (tolerance 0 cells)."""
         length = context + horizon
-        rng = np.random.default_rng([split_seed(self.seed, "test"), seed])
-        start, indices = self._select("test", rng, count)
+        rng = np.random.default_rng([split_seed(self.seed, split), seed])
+        start, indices = self._select(split, rng, count)
         indices = np.concatenate([indices, self._action_indices(rng, count)], axis=1)[:, :length]  # episodes longer than seq_len
         rows, cols, _ = self.rollout(start, indices)
         frames, actions = self.render(rows, cols), self.one_hot(indices)

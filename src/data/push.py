@@ -476,8 +476,8 @@ class PushDataModule(EpisodeDataModule):
     action_space = ActionSpace("box", 2)
     distance_unit = "cm"
 
-    def control_episodes(self, count: int, context: int, horizon: int, seed: int) -> list[ControlEpisode]:
-        """`count` episodes of the test part (seeded from the test split's seed and `seed`), each
+    def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> list[ControlEpisode]:
+        """`count` new episodes of the `split` part (seeded from that split's seed and `seed`), each
         at a push (data/push_control.py)."""
         from data.push_control import control_episode  # it builds on this module
 
@@ -485,7 +485,7 @@ class PushDataModule(EpisodeDataModule):
         while len(episodes) < count:
             if index >= 20 * count:
                 raise SettingError(f"no push of an object within {horizon} steps in {index} episodes: lower plan.horizon or raise episode_length")
-            episode = control_episode(self.episode_settings(), (split_seed(self.seed, "test"), seed, index), context, horizon)
+            episode = control_episode(self.episode_settings(), (split_seed(self.seed, split), seed, index), context, horizon)
             episodes += [episode] if episode else []
             index += 1
         return episodes
