@@ -58,7 +58,12 @@ def test_the_export_is_a_lerobot_v3_dataset(exported):
     assert episodes["dataset_from_index"].tolist() == [0, 12, 24, 36, 48]
     assert episodes["videos/observation.image/from_timestamp"].tolist() == pytest.approx([0.0, 1.2, 2.4, 3.6, 4.8])
     stats = json.loads((root / "meta" / "stats.json").read_text())
-    assert len(stats["action"]["mean"]) == 2 and np.array(stats["observation.image"]["mean"]).shape == (3, 1, 1)
+    assert len(stats["action"]["mean"]) == 2 and np.array(stats["observation.image"]["q99"]).shape == (3, 1, 1)
+    assert set(stats) == {"action", "observation.tip", "observation.image", "timestamp", "frame_index", "episode_index", "index", "task_index"}
+    # each episode's own stats, from which lerobot's dataset tools rebuild stats.json (delete_episodes, split_dataset)
+    assert [list(count) for count in episodes["stats/action/count"]] == [[12]] * 5
+    assert np.stack([np.stack(row) for row in episodes["stats/observation.image/mean"][0]]).squeeze(-1).shape == (3, 1)  # [C][1][1]
+    assert len([c for c in episodes if c.startswith("stats/")]) == 8 * 10
 
 
 def test_the_round_trip_keeps_actions_exactly_and_frames_within_the_codec(exported):

@@ -166,19 +166,23 @@ def resize(pixels: torch.Tensor, height: int, width: int, channels: int) -> torc
 
 
 def feature_stats(values: np.ndarray) -> dict:
-    """lerobot's per-feature stats of [N, ...] values over axis 0 (an image's over N, H and W)."""
-    axes = (0, 2, 3) if values.ndim == 4 else 0
-    keep = values.ndim == 4
-    stats = {
-        "min": values.min(axis=axes, keepdims=keep), "max": values.max(axis=axes, keepdims=keep),
-        "mean": values.mean(axis=axes, keepdims=keep), "std": values.std(axis=axes, keepdims=keep),
-    }  # fmt: skip
-    if keep:
-        stats = {key: value[0] for key, value in stats.items()}  # [C, 1, 1]
-    stats["count"] = np.array([len(values)])
-    if not keep:
-        stats |= {f"q{round(q * 100):02d}": np.quantile(values, q, axis=0) for q in QUANTILES}
-    return {key: np.asarray(value, dtype=np.int64 if key == "count" else np.float64).reshape(-1 if not keep else value.shape).tolist() for key, value in stats.items()}
+    """lerobot's stats of [N, ...] values: per entry over N for vectors, per channel over N, H and W
+    for images ([C, 1, 1] each); min, max, mean, std, count and the quantiles q01 .. q99."""
+    if values.ndim == 4:
+        flat = values.transpose(1, 0, 2, 3).reshape(values.shape[1], -1).T  # [N * H * W, C]
+        shape = (values.shape[1], 1, 1)
+    else:
+        flat, shape = values.reshape(len(values), -1), (-1,)
+    stats = {"min": flat.min(0), "max": flat.max(0), "mean": flat.mean(0), "std": flat.std(0)}
+    stats |= {f"q{round(q * 100):02d}": np.quantile(flat, q, axis=0) for q in QUANTILES}
+    out = {key: np.asarray(value, np.float64).reshape(shape).tolist() for key, value in stats.items()}
+    return out | {"count": [len(values)]}
+
+
+def all_stats(columns: dict[str, np.ndarray], frames: np.ndarray, camera: str) -> dict[str, dict]:
+    """feature_stats of every feature: the vectors, the default scalars and the camera (in 0..1)."""
+    stats = {key: feature_stats(value) for key, value in columns.items()}
+    return stats | {camera: feature_stats(frames.astype(np.float32) / 255)}
 
 
 def write(
@@ -235,6 +239,7 @@ def write(
             "timestamp": (frame_index / fps).astype(np.float32), "frame_index": frame_index,
             "episode_index": episode_index, "index": np.arange(len(frames)), "task_index": np.zeros(len(frames), np.int64),
         }  # fmt: skip
+        scalars = {key: value[:, None].astype(np.float64) for key, value in defaults.items()}
         table = pa.table(
             {key: pa.FixedSizeListArray.from_arrays(pa.array(value.reshape(-1)), value.shape[1]) for key, value in columns.items()}
             | {key: pa.array(value) for key, value in defaults.items()}
@@ -251,6 +256,9 @@ def write(
             prefix + "from_timestamp": starts[:-1] / fps, prefix + "to_timestamp": starts[:-1] / fps + np.array(duration),
             "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
         })  # fmt: skip
+        # each episode's own stats, as lerobot's dataset tools (delete_episodes, split_dataset) rebuild stats.json from them
+        per_episode = [all_stats({k: v[a:b] for k, v in (columns | scalars).items()}, frames[a:b], camera) for a, b in zip(starts[:-1], starts[1:])]
+        meta = meta.assign(**{f"stats/{key}/{stat}": [done[key][stat] for done in per_episode] for key in per_episode[0] for stat in per_episode[0][key]})
         (staging / EPISODES_PATH).parent.mkdir(parents=True)
         pq.write_table(pa.Table.from_pandas(meta, preserve_index=False), staging / EPISODES_PATH, compression="snappy")
         pd.DataFrame({"task_index": [0]}, index=pd.Index([task], name="task")).to_parquet(staging / "meta" / "tasks.parquet")
@@ -271,10 +279,7 @@ def write(
             "data_path": DATA_PATH, "video_path": VIDEO_PATH, "robot_type": robot_type, "splits": splits,
         }  # fmt: skip
         (staging / "meta" / "info.json").write_text(json.dumps(info, indent=4))
-        stats = {key: feature_stats(value) for key, value in columns.items()}
-        stats |= {key: feature_stats(value[:, None].astype(np.float64)) for key, value in defaults.items()}
-        stats[camera] = feature_stats(frames.astype(np.float32) / 255)
-        (staging / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
+        (staging / "meta" / "stats.json").write_text(json.dumps(all_stats(columns | scalars, frames, camera), indent=4))
         os.replace(staging, target)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
