@@ -80,8 +80,9 @@ def export(overrides: list[str], out: str, codec: str, pix_fmt: str, crf: int) -
     print(
         f"wrote {folder}: {len(episodes)} episodes ({', '.join(f'{s} {r}' for s, r in ranges.items())}), {frames} frames at {fps} fps, "
         f"{size / 1e6:.2f} MB, in {time.perf_counter() - started:.1f} s\n"
-        f"read it back: python -m bench data=lerobot data.root={folder} data.height={datamodule.height} data.width={datamodule.width} "
-        f"data.channels={datamodule.channels} data.seq_len={datamodule.seq_len} data.action_norm=none"
+        f"read it back as the world's own windows and actions: python -m bench data=lerobot data.root={folder} data.height={datamodule.height} data.width={datamodule.width} "
+        f"data.channels={datamodule.channels} data.seq_len={datamodule.seq_len} data.stride={getattr(datamodule, 'stride', 1)} "
+        f"data.batch_size={datamodule.batch_size} data.action_norm=none"
     )
 
 
