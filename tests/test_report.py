@@ -250,3 +250,17 @@ def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
     assert "Spearman's rank correlation" not in markdown  # two configurations: no rank to speak of
     (row,) = pd.read_csv(folder / "control_contrasts.csv").itertuples()
     assert (row.A, row.B, row.n) == ("afa", "prednet", 3) and row.difference == pytest.approx(0.65)
+
+
+def test_a_contrast_pairs_the_settings_that_follow_its_key():
+    """gu_ablation_matched sets r_stack_sizes by num_gu, so 'num_gu=1 / num_gu=2' pairs each
+    unit count with the other's channels (it matched nothing when every other part had to stay);
+    a setting that varies on its own (precision) must still match, and a missing cell stays unmatched."""
+    from bench.verdicts import expand
+
+    matched = ["num_gu=1, r_stack_sizes=[24, 24]", "num_gu=2, r_stack_sizes=[16, 16]", "num_gu=4, r_stack_sizes=[10, 10]"]
+    pairs, unmatched = expand(["num_gu=1 / num_gu=2", "num_gu=4 / num_gu=2"], matched, pd.DataFrame({"configuration": matched}))
+    assert pairs == [(matched[0], matched[1]), (matched[2], matched[1])] and not unmatched
+    factorial = ["num_gu=1, precision=32", "num_gu=1, precision=bf16", "num_gu=2, precision=32"]
+    pairs, unmatched = expand(["num_gu=1 / num_gu=2"], factorial, pd.DataFrame({"configuration": factorial}))
+    assert pairs == [(factorial[0], factorial[2])]  # bf16 has no num_gu=2 run: not paired with precision=32

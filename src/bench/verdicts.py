@@ -105,11 +105,25 @@ def expand(specs: list[str] | None, order: list[str], finished: pd.DataFrame) ->
             if a == "*":
                 found += [(label, b)] if label != b and (b == COPY_LAST or b in present) and b not in parts else []
             elif a in parts:
-                other = COPY_LAST if b == COPY_LAST else ", ".join(b if part == a else part for part in parts)
+                other = COPY_LAST if b == COPY_LAST else counterpart(parts, a, b, present)
                 found += [(label, other)] if other == COPY_LAST or other in present else []
         pairs += [pair for pair in found if pair not in pairs]
         unmatched += [] if found else [spec]
     return pairs, unmatched
+
+
+def counterpart(parts: list[str], a: str, b: str, present: list[str]) -> str | None:
+    """The configuration with part `b` in place of `a` and the label's other parts, except those
+    that follow a's place across the sweep (one value for each of its values): gu_ablation_matched
+    sets r_stack_sizes by num_gu, so num_gu=1's counterpart at num_gu=2 has num_gu=2's channels."""
+    swapped = ", ".join(b if part == a else part for part in parts)
+    if swapped in present:
+        return swapped
+    rows = [label.split(", ") for label in present if len(label.split(", ")) == len(parts)]  # a label's i-th part is the i-th swept key
+    i = parts.index(a)
+    follows = {j for j in range(len(parts)) if all(len({r[j] for r in rows if r[i] == q[i]}) == 1 for q in rows)}
+    matches = [", ".join(r) for r in rows if r[i] == b and all(r[j] == parts[j] for j in range(len(parts)) if j not in follows)]
+    return matches[0] if len(matches) == 1 else None
 
 
 def contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFrame:
