@@ -113,12 +113,9 @@ def expand(specs: list[str] | None, order: list[str], finished: pd.DataFrame) ->
 
 
 def counterpart(parts: list[str], a: str, b: str, present: list[str]) -> str | None:
-    """The configuration with part `b` in place of `a` and the label's other parts, except those
+    """The configuration with part `b` in place of `a` and the label's other parts, but for those
     that follow a's place across the sweep (one value for each of its values): gu_ablation_matched
     sets r_stack_sizes by num_gu, so num_gu=1's counterpart at num_gu=2 has num_gu=2's channels."""
-    swapped = ", ".join(b if part == a else part for part in parts)
-    if swapped in present:
-        return swapped
     rows = [label.split(", ") for label in present if len(label.split(", ")) == len(parts)]  # a label's i-th part is the i-th swept key
     i = parts.index(a)
     follows = {j for j in range(len(parts)) if all(len({r[j] for r in rows if r[i] == q[i]}) == 1 for q in rows)}

@@ -2,10 +2,10 @@
 
 A world that can be controlled has `control_episodes(count, context, horizon, seed, split)`,
 returning `ControlEpisode`s drawn from its held-out `split` ("val" to choose a plan, "test" for the
-final numbers): the first `context` frames of an episode and
-the actions between them, a live `Simulator` standing where the last of them was taken, and a goal:
-the frame the episode's own actions reach `horizon` steps later, so every goal is reachable in
-`horizon` steps. A planner has `horizon` steps to bring the simulator within `tolerance` of it.
+final numbers): the first `context` frames of an episode and the actions between them, a live
+`Simulator` standing where the last of them was taken, and a goal: the frame the episode's own
+actions reach `horizon` steps later, so every goal is reachable in `horizon` steps. A planner has
+`horizon` steps to bring the simulator within `tolerance` of it.
 
 A `Simulator` acts, renders and measures, and can save and restore its state, so the same planner
 can use the true world as its model (the oracle): `save()` then `restore()` must replay exactly.
@@ -62,4 +62,3 @@ class ControlEpisode:
     actions: torch.Tensor  # [context - 1, A]: a_0 .. a_{c-2}
     goal: torch.Tensor  # [C, H, W]: the frame `horizon` steps after the context's last
     tolerance: float  # success: simulator.distance() <= tolerance
-

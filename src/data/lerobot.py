@@ -14,6 +14,7 @@ values). Recorded data has no counterfactual futures: no cf_* keys, so no cf met
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import time
@@ -135,18 +136,21 @@ class LeRobotDataModule(SequenceDataModule):
         bounds = np.cumsum([0] + [counts[s] for s in SPLITS])
         return {s: sorted(int(e) for e in order[bounds[i] : bounds[i + 1]]) for i, s in enumerate(SPLITS)}
 
+    @functools.cached_property
+    def content_hash(self) -> str:
+        return folder_hash(self.recording.root)
+
     def cache_settings(self) -> dict:
         return {
-            "world": "lerobot", "content": folder_hash(self.recording.root), "source": source_hash([Path(__file__).with_name("lerobot_format.py")]),
+            "world": "lerobot", "content": self.content_hash, "source": source_hash([Path(__file__).with_name("lerobot_format.py")]),
             "camera": self.camera, "action_key": self.action_key, "height": self.height, "width": self.width, "channels": self.channels,
         }  # fmt: skip
 
     def _decode(self) -> dict[str, torch.Tensor]:
-        """Every recorded frame (uint8, resized) and action with its episode and frame index, from
-        the cache or decoded once."""
+        """Every recorded frame (uint8, resized), its action (normalised by `action_norm`) and its
+        episode, the frames and raw actions from the cache or decoded once."""
         if self.decoded is None:
             settings = self.cache_settings()
-            self.content_hash = settings["content"]
             name = f"lerobot-{cache.settings_key(settings)}"
             with cache.locked(self.cache_dir, name):
                 tensors = cache.load(self.cache_dir, name, settings)
@@ -155,7 +159,7 @@ class LeRobotDataModule(SequenceDataModule):
                     started = time.perf_counter()
                     table = read_frames_table(self.recording, [self.action_key])
                     tensors = {
-                        "frames": decode_camera(self.recording, self.camera, self.height, self.width, self.channels),
+                        "frames": decode_camera(self.recording, table, self.camera, self.height, self.width, self.channels),
                         "actions": torch.tensor(vectors(table[self.action_key])),
                         "episode_index": torch.tensor(table.episode_index.to_numpy(np.int64)),
                     }
@@ -164,7 +168,8 @@ class LeRobotDataModule(SequenceDataModule):
                     log.info("lerobot %s: decoded %d frames in %.1f s, cached as %s/%s.pt", self.recording.root, len(table), info["decode_s"], self.cache_dir, name)
                 else:
                     log.info("lerobot %s: loaded %s/%s.pt", self.recording.root, self.cache_dir, name)
-            self.decoded = tensors
+            mean, std = self.action_scale(tensors["actions"])
+            self.decoded = tensors | {"actions": (tensors["actions"] - mean) / std}
         return self.decoded
 
     def action_scale(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -180,8 +185,7 @@ class LeRobotDataModule(SequenceDataModule):
 
     def generate(self, split: str, seed: int) -> dict[str, torch.Tensor]:
         decoded = self._decode()
-        mean, std = self.action_scale(decoded["actions"])
-        actions = (decoded["actions"] - mean) / std
+        actions = decoded["actions"]
         k, span = self.frame_stride, (self.seq_len - 1) * self.frame_stride + 1
         frames, moves = [], []
         for episode in self.split_episodes[split]:
@@ -198,7 +202,6 @@ class LeRobotDataModule(SequenceDataModule):
     @property
     def source(self) -> dict:
         """The dataset's identity, for the run's MLflow dataset inputs."""
-        self._decode()
         return {
             "uri": str(self.recording.root.resolve()), "repo_id": self.recording.info.get("repo_id", self.recording.root.name),
             "fps": self.recording.fps, "episodes": len(self.recording.episodes), "content_hash": self.content_hash,

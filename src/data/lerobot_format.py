@@ -107,12 +107,11 @@ def vectors(column: pd.Series) -> np.ndarray:
     return np.stack(column.to_numpy()).astype(np.float32)
 
 
-def decode_camera(recording: Recording, camera: str, height: int, width: int, channels: int) -> torch.Tensor:
-    """Every frame of `camera`, episode after episode in `index` order, resized to height x width
-    (area averaging) and grey (ITU-R 601 luma) if `channels` is 1: uint8 [frames, C, H, W]."""
+def decode_camera(recording: Recording, table: pd.DataFrame, camera: str, height: int, width: int, channels: int) -> torch.Tensor:
+    """Every frame of `camera`, one per row of `table` (read_frames_table), resized to height x
+    width (area averaging) and grey (ITU-R 601 luma) if `channels` is 1: uint8 [frames, C, H, W]."""
     import av  # only this world needs PyAV
 
-    table = read_frames_table(recording, [])
     episodes = recording.episodes.set_index("episode_index")
     out = torch.empty((len(table), channels, height, width), dtype=torch.uint8)
     prefix = f"videos/{camera}/"
