@@ -16,7 +16,7 @@ from bench.app import prepare
 from bench.errors import ConfigError
 from bench.export import main as export_main
 from conftest import run_cli
-from data import lerobot_format
+from data import SettingError, lerobot_format
 from data.lerobot import LeRobotDataModule
 from data.minimal import MinimalDataModule
 from data.push import PushDataModule
@@ -179,6 +179,26 @@ def test_bad_input_names_the_key_and_the_fix(workdir, make_cfg, recorded, overri
         prepare(make_cfg(["data=lerobot", "model.height=4", *[f"{k}={v}" for k, v in settings.items()]]))
     assert str(error.value) == message.format(tmp=workdir) or str(error.value).startswith(message.format(tmp=workdir)), str(error.value)
     assert "\n" not in str(error.value)
+
+
+def test_an_older_format_and_a_video_that_disagrees_with_its_index_are_refused(workdir, make_cfg, tmp_path):
+    """A v2.1 dataset is named as such (with the script that converts it), and a video whose frames
+    are not where meta/episodes says is refused rather than read as the wrong frames."""
+    old = synthetic(tmp_path / "old")
+    info = json.loads((old / "meta" / "info.json").read_text())
+    (old / "meta" / "info.json").write_text(json.dumps(info | {"codebase_version": "v2.1"}))
+    with pytest.raises(ConfigError) as error:
+        prepare(make_cfg(["data=lerobot", "model.height=4", f"data.root={old}", "data.seq_len=3", "data.batch_size=1"]))
+    assert str(error.value) == f"data.root={str(old)!r} is a LeRobotDataset v2.1, not v3.x: convert it with lerobot's convert_dataset_v21_to_v30 script first"
+
+    shifted = synthetic(tmp_path / "shifted")
+    path = next((shifted / "meta" / "episodes").glob("*/*.parquet"))
+    table = pq.read_table(path).to_pandas()
+    table.loc[table.episode_index == 2, "videos/observation.images.top/from_timestamp"] += 0.5  # 2.5 frames at 5 fps: between two of its frames
+    pq.write_table(pa.Table.from_pandas(table, preserve_index=False), path)
+    data = LeRobotDataModule(str(shifted), height=4, width=4, seq_len=3, stride=1, batch_size=1, cache_dir=str(tmp_path / "cache"))
+    with pytest.raises(SettingError, match=r"^camera='observation.images.top': .* has no frame within 0.0001 s of .* \(episode 2, frame \d+\): the video and meta/episodes disagree$"):
+        data.setup()
 
 
 def test_a_run_on_a_recorded_dataset_logs_it_and_no_cf_metrics(workdir, exported):
