@@ -12,8 +12,8 @@ from conftest import JOB_QUICK, QUICK, run_cli
 from mlflow import MlflowClient
 
 from bench.components import build
-from bench.control import act, plan_config
-from bench.planner import CEM
+from bench.control import act, outcome, plan_config, references
+from bench.planner import CEM, frame_cost
 from models.copylast import CopyLast
 
 
@@ -25,7 +25,7 @@ def minimal(make_cfg):
 def success(world, planner: str, model=None, episodes: int = 40) -> float:
     plan = plan_config([])
     cem = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing)
-    done = [act(episode, planner, model, cem, world.action_space, plan.horizon, np.random.default_rng([0, i]))
+    done = [act(episode, planner, model, cem, world.action_space, plan.horizon, plan.blur, np.random.default_rng([0, i]))
             for i, episode in enumerate(world.control_episodes(episodes, plan.context, plan.horizon, 0))]  # fmt: skip
     return float(np.mean([result["success"] for result in done]))
 
@@ -44,6 +44,43 @@ def test_the_oracle_reaches_goals_random_actions_do_not(minimal):
 def test_a_model_blind_to_the_action_plans_no_better_than_random(minimal):
     blind, random = success(minimal, "model", CopyLast()), success(minimal, "random")
     assert blind < 0.5 and abs(blind - random) < 0.2, (blind, random)
+
+
+def test_a_blurred_cost_prefers_an_object_near_its_goal_to_one_out_of_view():
+    """A bright pixel 2 px from its goal place, 6 px from it, and gone: plain pixel MSE ranks gone
+    best and cannot tell near from far; blurred by 2 px, near is best and far is worst."""
+    goal = torch.zeros(1, 16, 16)
+    goal[0, 8, 8] = 1.0
+    frames = torch.stack([goal.roll(2, -1), goal.roll(6, -1), torch.zeros_like(goal)])[:, None]  # [N, h=1, C, H, W]
+    near, far, gone = frame_cost(goal)(frames)
+    assert near == far > gone
+    near, far, gone = frame_cost(goal, blur=2.0)(frames)
+    assert near < gone < far
+    assert frame_cost(goal, blur=2.0)(goal[None, None]) == 0
+
+
+def test_random_and_oracle_are_played_once_per_world_and_plan(minimal, make_cfg, tmp_path, monkeypatch):
+    """Every model planned on a world shares its random and oracle results: the first call plays
+    them (as act does), a second one reads them back, and another plan or world seed plays anew."""
+    world = make_cfg(["data=minimal"]).data
+    plan = plan_config([f"plan.cache_dir={tmp_path}", "plan.episodes=6", "plan.samples=16", "plan.elites=4"])
+    episodes = minimal.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed, plan.split)
+    cem = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing)
+    direct = outcome([act(e, "oracle", None, cem, minimal.action_space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, i])) for i, e in enumerate(episodes)])
+    first, entry = references(world, plan, episodes, cem, minimal.action_space)
+    assert torch.equal(first["oracle"]["success"], direct["success"]) and torch.equal(first["oracle"]["distance"], direct["distance"])
+    assert first["oracle"]["success"].all() and not first["random"]["success"].all()
+
+    def played(*args):
+        raise AssertionError("played again")
+
+    monkeypatch.setattr("bench.control.act", played)
+    again, same = references(world, plan, episodes, cem, minimal.action_space)
+    assert same == entry and all(torch.equal(first[p][key], again[p][key]) for p in first for key in first[p])
+    for other_world, other_plan in [(world, plan_config([f"plan.cache_dir={tmp_path}", "plan.episodes=6", "plan.samples=8", "plan.elites=4"])),
+                                    (make_cfg(["data=minimal", "seed=1"]).data, plan)]:  # fmt: skip
+        with pytest.raises(AssertionError, match="played again"):
+            references(other_world, other_plan, episodes, cem, minimal.action_space)
 
 
 def test_a_logged_model_plans_as_a_run_of_its_own(workdir):
@@ -76,7 +113,7 @@ def test_a_simulated_episode_starts_where_its_policy_left_it_and_is_put_back(mak
     simulator = episode.simulator
     assert torch.equal(simulator.observe(), episode.frames[-1]) and simulator.distance() > episode.tolerance
     before = simulator.distance()
-    result = act(episode, "random", None, CEM(4, 1, 2), world.action_space, 5, np.random.default_rng(0))
+    result = act(episode, "random", None, CEM(4, 1, 2), world.action_space, 5, 0.0, np.random.default_rng(0))
     assert len(result["actions"]) == 5 and result["distance"] != before  # it moved, then was put back
     assert torch.equal(simulator.observe(), episode.frames[-1]) and simulator.distance() == before
 

@@ -7,5 +7,7 @@ horizon: 5        # the goal is the frame the episode's own actions reach this m
 samples: 64       # action sequences scored per CEM iteration
 iterations: 3     # CEM refits per control step
 elites: 8         # best sequences each refit keeps
+blur: 0.0         # pixels: the cost's Gaussian blur of the candidate's last frame and the goal (0: plain pixel MSE)
 smoothing: 0.1    # discrete actions: share of the uniform mixed into each refit, so no action dies out
 seed: 0           # episodes and sampling: every planner sees the same episodes and draws
+cache_dir: .cache/bench   # random and oracle results, shared by every model planned on the same world and plan

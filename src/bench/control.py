@@ -15,12 +15,16 @@ from the same state and with the same random draws:
 Logged: `control/success` (share of episodes that reached the goal within the world's tolerance
 in the step budget), `control/final_distance` (in the world's unit, tag `distance_unit`),
 `control/plan_s` (seconds of planning per control step), each also as `control/random_*` and
-`control/oracle_*`, and `control_strips.png` (a success and a failure of the model's). The store is
---tracking-uri, else $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db.
+`control/oracle_*`, and `control_strips.png` (a success and a failure of the model's). Random and
+oracle do not use the model, so every model planned on the same world and plan shares them: they
+are computed once and cached in `plan.cache_dir` (`references`). The store is --tracking-uri, else
+$MLFLOW_TRACKING_URI, else sqlite:///mlflow.db.
 """
 
 from __future__ import annotations
 
+import hashlib
+import importlib.metadata
 import time
 from pathlib import Path
 
@@ -29,17 +33,20 @@ import torch
 from hydra.experimental.callback import Callback
 from omegaconf import OmegaConf
 
+import data
 from bench import figures, ranks
 from bench.app import config_dir
 from bench.components import build
 from bench.errors import ConfigError
 from bench.evaluate import load_logged, run_command
-from bench.planner import CEM, model_costs, simulator_costs
+from bench.planner import CEM, frame_cost, model_costs, simulator_costs
 from bench.provenance import source_tags
 from bench.tracking import RetryingClient, config_hash, ensure_experiment, latest_run, log_config, log_results, where_to_view
+from data import cache
 from data.control import ControlEpisode
 
 PLANNERS = ("model", "random", "oracle")
+REFERENCES = ("random", "oracle")  # the planners that do not use the model
 
 
 def plan_config(overrides: list[str]):
@@ -53,6 +60,8 @@ def plan_config(overrides: list[str]):
     for key in ("episodes", "context", "horizon", "samples", "iterations", "elites"):
         if not isinstance(plan[key], int) or plan[key] < 1:
             raise ConfigError(f"plan.{key}={plan[key]!r} is invalid: use a whole number, 1 or more")
+    if not isinstance(plan.blur, (int, float)) or plan.blur < 0:
+        raise ConfigError(f"plan.blur={plan.blur!r} is invalid: use a width in pixels, 0 (plain pixel MSE) or more")
     if plan.split not in ("val", "test"):
         raise ConfigError(f"plan.split={plan.split!r} is invalid: use val (to choose the plan's settings) or test (the final numbers)")
     if plan.elites > plan.samples:
@@ -60,10 +69,11 @@ def plan_config(overrides: list[str]):
     return plan
 
 
-def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: int, generator: np.random.Generator) -> dict:
+def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: int, blur: float, generator: np.random.Generator) -> dict:
     """One episode with one planner: the simulator is put back where it started afterwards."""
     simulator, start = episode.simulator, episode.simulator.save()
     frames, actions, plan_s = list(episode.frames), list(episode.actions), []
+    cost = frame_cost(episode.goal, blur)
     for step in range(horizon):
         if simulator.distance() <= episode.tolerance:
             break
@@ -72,7 +82,7 @@ def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: 
             action = space.sample(generator, ())
         else:
             past = torch.stack(actions) if actions else episode.actions  # [c - 1, A], empty at c = 1
-            costs = model_costs(model, torch.stack(frames), past, episode.goal) if planner == "model" else simulator_costs(simulator, episode.goal)
+            costs = model_costs(model, torch.stack(frames), past, cost) if planner == "model" else simulator_costs(simulator, cost)
             action = cem.plan(costs, space, horizon - step, generator)[0]
             plan_s.append(time.perf_counter() - started)
         simulator.act(action)
@@ -82,6 +92,49 @@ def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: 
     simulator.restore(start)
     executed = actions[len(episode.actions) :]
     return {"success": distance <= episode.tolerance, "distance": distance, "plan_s": plan_s, "frames": frames, "actions": executed}
+
+
+def outcome(done: list[dict]) -> dict[str, torch.Tensor]:
+    """Episodes' results as tensors: success and final distance per episode, planning seconds per step."""
+    return {
+        "success": torch.tensor([r["success"] for r in done]),
+        "distance": torch.tensor([r["distance"] for r in done], dtype=torch.float64),
+        "plan_s": torch.tensor([s for r in done for s in r["plan_s"]], dtype=torch.float64),
+    }
+
+
+def code_hash() -> str:
+    """Hash of what the reference planners' results follow from besides the settings: the worlds
+    (the data package, its assets included), the planner and this file."""
+    digest = hashlib.sha256()
+    files = sorted(path for path in Path(data.__file__).parent.rglob("*") if path.is_file() and "__pycache__" not in path.parts)
+    for path in [*files, Path(__file__).with_name("planner.py"), Path(__file__)]:
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def references(cfg_data, plan, episodes: list[ControlEpisode], cem: CEM, space) -> tuple[dict[str, dict[str, torch.Tensor]], str]:
+    """Random actions and the oracle on `episodes`, and the name of their cache entry. Neither uses
+    the model, so they are computed once per world and plan and read back after: a study planning
+    six models per seed plays the oracle once per seed, not six times. Keyed by the world's settings,
+    the plan, the code (code_hash) and PyBullet's version; their plan_s is the first run's."""
+    settings = {
+        "data": {key: value for key, value in OmegaConf.to_container(cfg_data, resolve=True).items() if key != "cache_dir"},
+        "plan": {key: value for key, value in OmegaConf.to_container(plan).items() if key != "cache_dir"},
+        "code": code_hash(),
+        "pybullet": importlib.metadata.version("pybullet"),
+    }
+    name = f"control-{cache.settings_key(settings)}"
+    with cache.locked(plan.cache_dir, name):  # the jobs of a sweep: one plays them, the others wait
+        tensors = cache.load(plan.cache_dir, name, settings)
+        if tensors is None:
+            cache.ensure_writable(plan.cache_dir)  # before spending the time
+            tensors = {}
+            for planner in REFERENCES:
+                done = [act(episode, planner, None, cem, space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, index])) for index, episode in enumerate(episodes)]
+                tensors |= {f"{planner}/{key}": value for key, value in outcome(done).items()}
+            cache.save(plan.cache_dir, name, tensors, settings)
+    return {planner: {key: tensors[f"{planner}/{key}"] for key in ("success", "distance", "plan_s")} for planner in REFERENCES}, name
 
 
 def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
@@ -94,27 +147,27 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     model.eval()
     episodes = datamodule.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed, plan.split)
     cem, space = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing), datamodule.action_space
-    results = {planner: [] for planner in PLANNERS}
-    for index, episode in enumerate(episodes):
-        for planner in PLANNERS:  # the same draws for each
-            results[planner].append(act(episode, planner, model, cem, space, plan.horizon, np.random.default_rng([plan.seed, index])))
+    # the same draws for each planner: episode i's generator is seeded by (plan.seed, i)
+    planned = [act(episode, "model", model, cem, space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, index])) for index, episode in enumerate(episodes)]
+    shared, entry = references(cfg.data, plan, episodes, cem, space)
+    outcomes = {"model": outcome(planned), **shared}
 
     scalars = {}
-    for planner, done in results.items():
+    for planner, result in outcomes.items():
         prefix = "control/" if planner == "model" else f"control/{planner}_"
-        scalars[f"{prefix}success"] = float(np.mean([r["success"] for r in done]))
-        scalars[f"{prefix}final_distance"] = float(np.mean([r["distance"] for r in done]))
+        scalars[f"{prefix}success"] = float(result["success"].double().mean())
+        scalars[f"{prefix}final_distance"] = float(result["distance"].mean())
         if planner != "random":
-            scalars[f"{prefix}plan_s"] = float(np.mean([s for r in done for s in r["plan_s"]] or [0.0]))
+            scalars[f"{prefix}plan_s"] = float(result["plan_s"].mean()) if len(result["plan_s"]) else 0.0
 
     known = source.data.tags
     tags = {key: known[key] for key in ("model", "data", "seed") if key in known}
-    tags |= {**source_tags(), "controls_run": run_id, "evaluated_model": model_uri, "distance_unit": datamodule.distance_unit}
+    tags |= {**source_tags(), "controls_run": run_id, "evaluated_model": model_uri, "distance_unit": datamodule.distance_unit, "control_references": entry}
     new_id = client.create_run(source.info.experiment_id, run_name=f"control-{source.info.run_name}", tags=tags).info.run_id
     try:
         log_config(client, new_id, OmegaConf.merge(cfg, {"plan": plan}))
         log_results(client, new_id, scalars, {})
-        shown = [(f"{'success' if r['success'] else 'failure'} (episode {i})", episodes[i], r) for i, r in first_of_each(results["model"])]
+        shown = [(f"{'success' if r['success'] else 'failure'} (episode {i})", episodes[i], r) for i, r in first_of_each(planned)]
         if shown:
             client.log_figure(new_id, figures.control_strips(shown, space), "control_strips.png")
     except BaseException:

@@ -1,8 +1,9 @@
 """Model-predictive control: the cross-entropy method over action sequences, scored by a model.
 
 Each control step, CEM samples `samples` action sequences for the steps left, scores every one by
-the pixel MSE between the frame it is predicted to end on and the goal frame, refits its sampling distribution to the `elites` best and repeats
-`iterations` times; the first action of the best sequence seen is executed, and the next step plans
+the pixel MSE between the frame it is predicted to end on and the goal frame (both blurred first,
+where `blur` is set: `frame_cost`), refits its sampling distribution to the `elites` best and
+repeats `iterations` times; the first action of the best sequence seen is executed, and the next step plans
 again (receding horizon). Discrete worlds sample from a categorical per step, continuous ones from
 a Gaussian per step clipped to [-1, 1] (data/control.py's ActionSpace). The same planner scores
 with a trained model (`model_costs`) or with the world's simulator itself (`simulator_costs`, the
@@ -22,13 +23,29 @@ from data.control import ActionSpace, Simulator
 Costs = Callable[[Tensor], Tensor]  # action sequences [N, h, A] -> cost per sequence [N]
 
 
-def goal_cost(frames: Tensor, goal: Tensor) -> Tensor:
-    """frames [N, h, C, H, W] -> the last frame's MSE to the goal, [N]: the goal is due when the
-    step budget ends."""
-    return ((frames[:, -1] - goal) ** 2).flatten(1).mean(-1)
+def frame_cost(goal: Tensor, blur: float = 0.0) -> Callable[[Tensor], Tensor]:
+    """The cost of a candidate's frames [N, h, C, H, W]: the last frame's MSE to the goal [C, H, W]
+    (the goal is due when the step budget ends), both blurred by a Gaussian of `blur` pixels first
+    (0: none). Unblurred, an object that misses its goal place costs the same wherever it is, and
+    more than if it were out of view; blurred, one within about the blur's width of its goal place
+    costs less than out of view, and nearer costs less."""
+    if blur <= 0:
+        return lambda frames: ((frames[:, -1] - goal) ** 2).flatten(1).mean(-1)
+    radius = max(1, round(3 * blur))
+    kernel = torch.exp(-0.5 * (torch.arange(-radius, radius + 1, dtype=goal.dtype) / blur) ** 2)
+    kernel = kernel / kernel.sum()
+    channels = goal.shape[0]
+
+    def smooth(images: Tensor) -> Tensor:  # [N, C, H, W], separable, edges replicated (the table goes on)
+        images = nn.functional.pad(images, (radius, radius, radius, radius), mode="replicate")
+        images = nn.functional.conv2d(images, kernel.view(1, 1, 1, -1).expand(channels, 1, 1, -1), groups=channels)
+        return nn.functional.conv2d(images, kernel.view(1, 1, -1, 1).expand(channels, 1, -1, 1), groups=channels)
+
+    target = smooth(goal[None])
+    return lambda frames: ((smooth(frames[:, -1]) - target) ** 2).flatten(1).mean(-1)
 
 
-def model_costs(model: nn.Module, frames: Tensor, actions: Tensor, goal: Tensor) -> Costs:
+def model_costs(model: nn.Module, frames: Tensor, actions: Tensor, cost: Callable[[Tensor], Tensor]) -> Costs:
     """Costs from the model's closed loop: the true frames so far [c, C, H, W] and the actions
     between them [c - 1, A], then each candidate's actions with the model fed its own predictions."""
 
@@ -41,12 +58,12 @@ def model_costs(model: nn.Module, frames: Tensor, actions: Tensor, goal: Tensor)
         # a_{c-1} .. a_{c+h-2} make x_c .. x_{c+h-1}; the window's last action makes no frame in it
         moves = torch.cat([past, candidates, candidates.new_zeros(count, 1, candidates.shape[-1])], dim=1)
         predicted = model(window, moves, extrap_start=context)[:, context:]
-        return goal_cost(predicted, goal)
+        return cost(predicted)
 
     return costs
 
 
-def simulator_costs(simulator: Simulator, goal: Tensor) -> Costs:
+def simulator_costs(simulator: Simulator, cost: Callable[[Tensor], Tensor]) -> Costs:
     """Costs from the world itself: each candidate played in the simulator, which is then restored."""
 
     def costs(candidates: Tensor) -> Tensor:
@@ -58,7 +75,7 @@ def simulator_costs(simulator: Simulator, goal: Tensor) -> Costs:
                 simulator.act(action)
                 seen.append(simulator.observe())
             simulator.restore(saved)
-            result.append(goal_cost(torch.stack(seen)[None], goal)[0])
+            result.append(cost(torch.stack(seen)[None])[0])
         return torch.stack(result)
 
     return costs
