@@ -6,14 +6,16 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pybullet
 import pytest
 import torch
 from conftest import JOB_QUICK, QUICK, run_cli
 from mlflow import MlflowClient
 
 from bench.components import build
-from bench.control import act, outcome, plan_config, references
+from bench.control import act, control, outcome, plan_config, references
 from bench.planner import CEM, frame_cost
+from data.minimal import MinimalSimulator
 from models.copylast import CopyLast
 
 
@@ -83,7 +85,7 @@ def test_random_and_oracle_are_played_once_per_world_and_plan(minimal, make_cfg,
             references(other_world, other_plan, episodes, cem, minimal.action_space)
 
 
-def test_a_logged_model_plans_as_a_run_of_its_own(workdir):
+def test_a_logged_model_plans_as_a_run_of_its_own(workdir, monkeypatch):
     trained = run_cli(["model=afa", "data=minimal", *QUICK], workdir)
     assert trained.returncode == 0, trained.stderr[-3000:]
     client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")  # absolute: MLflow caches a store by its URI
@@ -99,6 +101,11 @@ def test_a_logged_model_plans_as_a_run_of_its_own(workdir):
     assert metrics["control/oracle_success"] == 1.0 and metrics["control/plan_s"] > 0
     assert controlled.data.params["plan.episodes"] == "3" and controlled.data.params["model.num_gu"] == "2"
     assert "control_strips.png" in {a.path for a in client.list_artifacts(controlled.info.run_id)}
+
+    closed = []  # every episode's simulator is closed (a line tracer's holds a PyBullet client of ~75 MB)
+    monkeypatch.setattr(MinimalSimulator, "close", lambda self: closed.append(self))
+    control(run.info.run_id, ["plan.episodes=3", "plan.samples=16", "plan.elites=4", f"plan.cache_dir={workdir / 'cache'}"], f"sqlite:///{workdir / 'mlflow.db'}")
+    assert len(closed) == 3
 
     bad = run_cli([run.info.run_id, "plan.horizn=4"], workdir, module="bench.control")
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error: 'plan.horizn=4': use plan.KEY=VALUE with a key of conf/plan/cem.yaml")
@@ -116,6 +123,8 @@ def test_a_simulated_episode_starts_where_its_policy_left_it_and_is_put_back(mak
     result = act(episode, "random", None, CEM(4, 1, 2), world.action_space, 5, 0.0, np.random.default_rng(0))
     assert len(result["actions"]) == 5 and result["distance"] != before  # it moved, then was put back
     assert torch.equal(simulator.observe(), episode.frames[-1]) and simulator.distance() == before
+    simulator.close()
+    assert not pybullet.getConnectionInfo(simulator.sim.client)["isConnected"]
 
 
 def test_a_sweep_plans_with_each_jobs_model_once(workdir):

@@ -147,9 +147,12 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     model.eval()
     episodes = datamodule.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed, plan.split)
     cem, space = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing), datamodule.action_space
-    # the same draws for each planner: episode i's generator is seeded by (plan.seed, i)
-    planned = [act(episode, "model", model, cem, space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, index])) for index, episode in enumerate(episodes)]
-    shared, entry = references(cfg.data, plan, episodes, cem, space)
+    try:  # the same draws for each planner: episode i's generator is seeded by (plan.seed, i)
+        planned = [act(episode, "model", model, cem, space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, index])) for index, episode in enumerate(episodes)]
+        shared, entry = references(cfg.data, plan, episodes, cem, space)
+    finally:  # a sweep's worker plans after each of its jobs: 50 open line-tracer episodes are about 4 GB
+        for episode in episodes:
+            episode.simulator.close()
     outcomes = {"model": outcome(planned), **shared}
 
     scalars = {}

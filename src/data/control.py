@@ -34,6 +34,9 @@ class Simulator(Protocol):
     def distance(self) -> float:
         """How far the world's state is from the episode's goal, in the world's own unit (`unit`)."""
 
+    def close(self) -> None:
+        """Free what it holds (a PyBullet world's client); it is not used after."""
+
 
 @dataclass
 class ActionSpace:

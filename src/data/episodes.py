@@ -209,6 +209,10 @@ class BulletSimulator:
         pybullet.restoreState(saved, physicsClientId=self.sim.client)
         pybullet.removeState(saved, physicsClientId=self.sim.client)
 
+    def close(self) -> None:
+        """Disconnect the client (a line-tracer episode's holds about 75 MB: its floor's texture)."""
+        self.sim.__exit__(None, None, None)
+
 
 def cut(client: int, recording: dict[str, list], found: int, context: int, horizon: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A PyBullet world's played episode (`recording`: per step its saved `states`, `frames` and

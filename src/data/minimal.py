@@ -211,6 +211,9 @@ class MinimalSimulator:
     def restore(self, saved: tuple[int, int]) -> None:
         self.cell = saved
 
+    def close(self) -> None:
+        pass  # nothing held
+
     def distance(self) -> float:
         """Cells between the object and the goal's cell, across the wrapping borders (Manhattan)."""
         gaps = [(self.goal[0] - self.cell[0]) % self.world.height, (self.goal[1] - self.cell[1]) % self.world.width]
