@@ -23,7 +23,6 @@ $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.metadata
 import time
 from pathlib import Path
@@ -44,6 +43,7 @@ from bench.provenance import source_tags
 from bench.tracking import RetryingClient, config_hash, ensure_experiment, latest_run, log_config, log_results, where_to_view
 from data import cache
 from data.control import ControlEpisode
+from data.episodes import source_hash
 
 PLANNERS = ("model", "random", "oracle")
 REFERENCES = ("random", "oracle")  # the planners that do not use the model
@@ -106,11 +106,8 @@ def outcome(done: list[dict]) -> dict[str, torch.Tensor]:
 def code_hash() -> str:
     """Hash of what the reference planners' results follow from besides the settings: the worlds
     (the data package, its assets included), the planner and this file."""
-    digest = hashlib.sha256()
     files = sorted(path for path in Path(data.__file__).parent.rglob("*") if path.is_file() and "__pycache__" not in path.parts)
-    for path in [*files, Path(__file__).with_name("planner.py"), Path(__file__)]:
-        digest.update(path.read_bytes())
-    return digest.hexdigest()[:16]
+    return source_hash([*files, Path(__file__).with_name("planner.py"), Path(__file__)])
 
 
 def references(cfg_data, plan, episodes: list[ControlEpisode], cem: CEM, space) -> tuple[dict[str, dict[str, torch.Tensor]], str]:
