@@ -4,6 +4,8 @@ plans from the tracking store as a run of its own."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pandas as pd
 import pybullet
@@ -35,7 +37,7 @@ def success(world, planner: str, model=None, episodes: int = 40) -> float:
 def test_the_oracle_reaches_goals_random_actions_do_not(minimal):
     """The goal is 5 moves of right or down away: random actions find the one order of them with
     probability C(10, 5) / 4^5 = 0.25 on average; CEM playing candidates in the simulator finds it."""
-    episode = minimal.control_episodes(1, 2, 5, 0)[0]
+    (episode,) = minimal.control_episodes(1, 2, 5, 0)
     start = episode.simulator.save()
     assert 0 < episode.simulator.distance() <= 5  # reachable in the budget
     oracle, random = success(minimal, "oracle"), success(minimal, "random")
@@ -66,9 +68,9 @@ def test_random_and_oracle_are_played_once_per_world_and_plan(minimal, make_cfg,
     them (as act does), a second one reads them back, and another plan or world seed plays anew."""
     world = make_cfg(["data=minimal"]).data
     plan = plan_config([f"plan.cache_dir={tmp_path}", "plan.episodes=6", "plan.samples=16", "plan.elites=4"])
-    episodes = minimal.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed, plan.split)
+    episodes = functools.partial(minimal.control_episodes, plan.episodes, plan.context, plan.horizon, plan.seed, plan.split)
     cem = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing)
-    direct = outcome([act(e, "oracle", None, cem, minimal.action_space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, i])) for i, e in enumerate(episodes)])
+    direct = outcome([act(e, "oracle", None, cem, minimal.action_space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, i])) for i, e in enumerate(episodes())])
     first, entry = references(world, plan, episodes, cem, minimal.action_space)
     assert torch.equal(first["oracle"]["success"], direct["success"]) and torch.equal(first["oracle"]["distance"], direct["distance"])
     assert first["oracle"]["success"].all() and not first["random"]["success"].all()
@@ -77,7 +79,7 @@ def test_random_and_oracle_are_played_once_per_world_and_plan(minimal, make_cfg,
         raise AssertionError("played again")
 
     monkeypatch.setattr("bench.control.act", played)
-    again, same = references(world, plan, episodes, cem, minimal.action_space)
+    again, same = references(world, plan, played, cem, minimal.action_space)  # read back: no episode is even built
     assert same == entry and all(torch.equal(first[p][key], again[p][key]) for p in first for key in first[p])
     for other_world, other_plan in [(world, plan_config([f"plan.cache_dir={tmp_path}", "plan.episodes=6", "plan.samples=8", "plan.elites=4"])),
                                     (make_cfg(["data=minimal", "seed=1"]).data, plan)]:  # fmt: skip
@@ -102,10 +104,19 @@ def test_a_logged_model_plans_as_a_run_of_its_own(workdir, monkeypatch):
     assert controlled.data.params["plan.episodes"] == "3" and controlled.data.params["model.num_gu"] == "2"
     assert "control_strips.png" in {a.path for a in client.list_artifacts(controlled.info.run_id)}
 
-    closed = []  # every episode's simulator is closed (a line tracer's holds a PyBullet client of ~75 MB)
+    # one episode open at a time, each closed after (a line tracer's holds a PyBullet client of ~75 MB):
+    # the model's pass builds the 3 episodes, and the references' pass (not cached yet) 3 more
+    built, closed, init, real_act = [], [], MinimalSimulator.__init__, act
+    monkeypatch.setattr(MinimalSimulator, "__init__", lambda self, *args: (built.append(self), init(self, *args))[1])
     monkeypatch.setattr(MinimalSimulator, "close", lambda self: closed.append(self))
+
+    def one_open(episode, *args):
+        assert len(built) - len(closed) == 1, f"{len(built) - len(closed)} episodes open"
+        return real_act(episode, *args)
+
+    monkeypatch.setattr("bench.control.act", one_open)
     control(run.info.run_id, ["plan.episodes=3", "plan.samples=16", "plan.elites=4", f"plan.cache_dir={workdir / 'cache'}"], f"sqlite:///{workdir / 'mlflow.db'}")
-    assert len(closed) == 3
+    assert len(built) == len(closed) == 6 and set(map(id, built)) == set(map(id, closed))
 
     bad = run_cli([run.info.run_id, "plan.horizn=4"], workdir, module="bench.control")
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error: 'plan.horizn=4': use plan.KEY=VALUE with a key of conf/plan/cem.yaml")

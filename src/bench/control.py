@@ -23,8 +23,10 @@ $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db.
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -91,7 +93,22 @@ def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: 
     distance = simulator.distance()
     simulator.restore(start)
     executed = actions[len(episode.actions) :]
-    return {"success": distance <= episode.tolerance, "distance": distance, "plan_s": plan_s, "frames": frames, "actions": executed}
+    return {"success": distance <= episode.tolerance, "distance": distance, "plan_s": plan_s, "frames": frames, "actions": executed,
+            "goal": episode.goal, "context": len(episode.frames)}  # fmt: skip
+
+
+def play(episodes: Iterable[ControlEpisode], planners: tuple[str, ...], model, cem: CEM, space, plan) -> dict[str, list[dict]]:
+    """Each planner on each episode, from the same state and with the same draws (episode i's
+    generator is seeded by (plan.seed, i)). The episodes come one at a time and each is closed
+    before the next is built: fifty open line-tracer episodes held about 4 GB."""
+    done = {planner: [] for planner in planners}
+    for index, episode in enumerate(episodes):
+        try:
+            for planner in planners:
+                done[planner].append(act(episode, planner, model, cem, space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, index])))
+        finally:
+            episode.simulator.close()
+    return done
 
 
 def outcome(done: list[dict]) -> dict[str, torch.Tensor]:
@@ -110,8 +127,9 @@ def code_hash() -> str:
     return source_hash([*files, Path(__file__).with_name("planner.py"), Path(__file__)])
 
 
-def references(cfg_data, plan, episodes: list[ControlEpisode], cem: CEM, space) -> tuple[dict[str, dict[str, torch.Tensor]], str]:
-    """Random actions and the oracle on `episodes`, and the name of their cache entry. Neither uses
+def references(cfg_data, plan, episodes: Callable[[], Iterable[ControlEpisode]], cem: CEM, space) -> tuple[dict[str, dict[str, torch.Tensor]], str]:
+    """Random actions and the oracle on the episodes that `episodes()` builds (only when they are not
+    cached yet), and the name of their cache entry. Neither uses
     the model, so they are computed once per world and plan and read back after: a study planning
     six models per seed plays the oracle once per seed, not six times. Keyed by the world's settings,
     the plan, the code (code_hash) and PyBullet's version; their plan_s is the first run's."""
@@ -126,10 +144,8 @@ def references(cfg_data, plan, episodes: list[ControlEpisode], cem: CEM, space) 
         tensors = cache.load(plan.cache_dir, name, settings)
         if tensors is None:
             cache.ensure_writable(plan.cache_dir)  # before spending the time
-            tensors = {}
-            for planner in REFERENCES:
-                done = [act(episode, planner, None, cem, space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, index])) for index, episode in enumerate(episodes)]
-                tensors |= {f"{planner}/{key}": value for key, value in outcome(done).items()}
+            done = play(episodes(), REFERENCES, None, cem, space, plan)
+            tensors = {f"{planner}/{key}": value for planner in REFERENCES for key, value in outcome(done[planner]).items()}
             cache.save(plan.cache_dir, name, tensors, settings)
     return {planner: {key: tensors[f"{planner}/{key}"] for key in ("success", "distance", "plan_s")} for planner in REFERENCES}, name
 
@@ -142,14 +158,10 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     if not hasattr(datamodule, "control_episodes"):
         raise ConfigError(f"data={world} has no control episodes: a world needs control_episodes() for bench.control (data/control.py; minimal, push and linetracer have them)")
     model.eval()
-    episodes = datamodule.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed, plan.split)
+    episodes = functools.partial(datamodule.control_episodes, plan.episodes, plan.context, plan.horizon, plan.seed, plan.split)
     cem, space = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing), datamodule.action_space
-    try:  # the same draws for each planner: episode i's generator is seeded by (plan.seed, i)
-        planned = [act(episode, "model", model, cem, space, plan.horizon, plan.blur, np.random.default_rng([plan.seed, index])) for index, episode in enumerate(episodes)]
-        shared, entry = references(cfg.data, plan, episodes, cem, space)
-    finally:  # a sweep's worker plans after each of its jobs: 50 open line-tracer episodes are about 4 GB
-        for episode in episodes:
-            episode.simulator.close()
+    planned = play(episodes(), ("model",), model, cem, space, plan)["model"]
+    shared, entry = references(cfg.data, plan, episodes, cem, space)
     outcomes = {"model": outcome(planned), **shared}
 
     scalars = {}
@@ -167,7 +179,7 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     try:
         log_config(client, new_id, OmegaConf.merge(cfg, {"plan": plan}))
         log_results(client, new_id, scalars, {})
-        shown = [(f"{'success' if r['success'] else 'failure'} (episode {i})", episodes[i], r) for i, r in first_of_each(planned)]
+        shown = [(f"{'success' if r['success'] else 'failure'} (episode {i})", r) for i, r in first_of_each(planned)]
         if shown:
             client.log_figure(new_id, figures.control_strips(shown, space), "control_strips.png")
     except BaseException:

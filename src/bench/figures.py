@@ -13,7 +13,7 @@ def _show(axis, image, title: str | None = None) -> None:
     """A [H, W] map in grey, or a [C, H, W] frame: in colour if it has 3 channels, else their mean."""
     if image.dim() == 3:
         image = image.permute(1, 2, 0) if image.shape[0] == 3 else image.mean(0)
-    axis.imshow(image.clamp(0, 1), cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
+    axis.imshow(image.detach().clamp(0, 1).cpu().numpy(), cmap="gray", vmin=0.0, vmax=1.0, interpolation="nearest")
     axis.set_xticks([])
     axis.set_yticks([])
     if title:
@@ -89,14 +89,15 @@ def unit_outputs(model, example: dict, step: int):
     return figure
 
 
-def control_strips(shown: list[tuple[str, object, dict]], space):
-    """bench.control: per episode a row of the goal, the context frames and the frames the model's
-    plan produced, each executed frame titled with the action that led to it (`space.describe`)."""
-    columns = max(1 + len(episode.frames) + len(result["actions"]) for _, episode, result in shown)
+def control_strips(shown: list[tuple[str, dict]], space):
+    """bench.control: per episode (an `act` result) a row of the goal, the context frames and the
+    frames the model's plan produced, each executed frame titled with the action that led to it
+    (`space.describe`)."""
+    columns = max(1 + len(result["frames"]) for _, result in shown)
     figure, axes = plt.subplots(len(shown), columns, figsize=(1.4 * columns, 1.5 * len(shown)), squeeze=False)
-    for row, (title, episode, result) in enumerate(shown):
-        context = len(episode.frames)
-        _show(axes[row, 0], episode.goal, "goal")
+    for row, (title, result) in enumerate(shown):
+        context = result["context"]
+        _show(axes[row, 0], result["goal"], "goal")
         for t, frame in enumerate(result["frames"]):
             label = f"x{t} (context)" if t < context else f"x{t} after {space.describe(result['actions'][t - context])}"
             _show(axes[row, 1 + t], frame, label)

@@ -1,8 +1,9 @@
 """What a world gives control with a model in the loop (bench.control): episodes to act in.
 
 A world that can be controlled has `control_episodes(count, context, horizon, seed, split)`,
-returning `ControlEpisode`s drawn from its held-out `split` ("val" to choose a plan, "test" for the
-final numbers): the first `context` frames of an episode and the actions between them, a live
+yielding `ControlEpisode`s drawn from its held-out `split` ("val" to choose a plan, "test" for the
+final numbers), each built when it is asked for, so that a caller can close one before the next
+(a PyBullet episode holds a client of its own): the first `context` frames of an episode and the actions between them, a live
 `Simulator` standing where the last of them was taken, and a goal: the frame the episode's own
 actions reach `horizon` steps later, so every goal is reachable in `horizon` steps. A planner has
 `horizon` steps to bring the simulator within `tolerance` of it.

@@ -39,7 +39,7 @@ serves stale data.
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -431,13 +431,14 @@ class LineTracerDataModule(EpisodeDataModule):
     action_space = ActionSpace("box", 2)
     distance_unit = "cm"
 
-    def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> list[ControlEpisode]:
+    def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> Iterator[ControlEpisode]:
         """`count` new episodes of the `split` part (seeded from that split's seed and `seed`), each at a
         step of its own (data/linetracer_control.py)."""
         from data.linetracer_control import control_episode  # it builds on this module
 
         settings = self.episode_settings()
-        return [control_episode(settings, (split_seed(self.seed, split), seed, index), context, horizon) for index in range(count)]
+        for index in range(count):
+            yield control_episode(settings, (split_seed(self.seed, split), seed, index), context, horizon)
 
     def example_sequences(self) -> dict[str, dict]:
         """The paper's Fig. 9: test episode 0 at 0, 0.8, 1.6, 2.4 and 2.8 s (steps that the episode holds)."""

@@ -21,6 +21,8 @@ actions are drawn after the selection, from the split's generator.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import torch
 
@@ -156,7 +158,7 @@ class MinimalDataModule(SequenceDataModule):
 
     distance_unit = "cells"  # control: Manhattan distance on the wrapping grid
 
-    def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> list[ControlEpisode]:
+    def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> Iterator[ControlEpisode]:
         """`count` sequences of the `split` part of sequence space (drawn from `seed`), cut after
         `context` frames; the goal is the object where the sequence's own actions put it `horizon`
         steps later, and success is reaching its cell (tolerance 0 cells)."""
@@ -166,12 +168,10 @@ class MinimalDataModule(SequenceDataModule):
         indices = np.concatenate([indices, self._action_indices(rng, count)], axis=1)[:, :length]  # episodes longer than seq_len
         rows, cols, _ = self.rollout(start, indices)
         frames, actions = self.render(rows, cols), self.one_hot(indices)
-        episodes = []
         for i in range(count):
             goal = (rows[i, length - 1], cols[i, length - 1])
             simulator = MinimalSimulator(self, (rows[i, context - 1], cols[i, context - 1]), goal)
-            episodes.append(ControlEpisode(simulator, frames[i, :context], actions[i, : context - 1], frames[i, length - 1], 0.0))
-        return episodes
+            yield ControlEpisode(simulator, frames[i, :context], actions[i, : context - 1], frames[i, length - 1], 0.0)
 
     def example_sequences(self) -> dict[str, dict]:
         """The paper's Fig. 2-5: a right-moving and a down-moving object through the centre."""

@@ -42,7 +42,7 @@ Episodes, windows, workers and the cache are data/episodes.py's, as for the line
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -476,19 +476,20 @@ class PushDataModule(EpisodeDataModule):
     action_space = ActionSpace("box", 2)
     distance_unit = "cm"
 
-    def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> list[ControlEpisode]:
+    def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> Iterator[ControlEpisode]:
         """`count` new episodes of the `split` part (seeded from that split's seed and `seed`), each
         at a push (data/push_control.py)."""
         from data.push_control import control_episode  # it builds on this module
 
-        episodes, index = [], 0
-        while len(episodes) < count:
+        found, index = 0, 0
+        while found < count:
             if index >= 20 * count:
                 raise SettingError(f"no push of an object within {horizon} steps in {index} episodes: lower plan.horizon or raise episode_length")
             episode = control_episode(self.episode_settings(), (split_seed(self.seed, split), seed, index), context, horizon)
-            episodes += [episode] if episode else []
+            if episode:
+                found += 1
+                yield episode
             index += 1
-        return episodes
 
     def contact_share(self, split: str = "train") -> float:
         """The share of frames x_t, t >= 1, that a push made."""
