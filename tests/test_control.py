@@ -15,7 +15,7 @@ from conftest import JOB_QUICK, QUICK, run_cli
 from mlflow import MlflowClient
 
 from bench.components import build
-from bench.control import act, control, outcome, plan_config, references
+from bench.control import act, control, first_of_each, outcome, plan_config, references
 from bench.planner import CEM, frame_cost
 from data.minimal import MinimalSimulator
 from models.copylast import CopyLast
@@ -170,3 +170,11 @@ def test_a_plan_is_chosen_on_val_episodes_and_scored_on_test(minimal):
     assert plan_config(["plan.split=val"]).split == "val"
     with pytest.raises(ValueError, match=r"^plan.split='train' is invalid: use val \(to choose the plan's settings\) or test"):
         plan_config(["plan.split=train"])
+
+
+def test_the_strip_shows_a_success_that_acted():
+    """An episode that starts within tolerance of its goal succeeds with no action; the strip's
+    success is the first that took one, else that one."""
+    done = [{"success": True, "actions": []}, {"success": False, "actions": [0]}, {"success": True, "actions": [0]}, {"success": True, "actions": [1]}]
+    assert [index for index, _ in first_of_each(done)] == [2, 1]
+    assert [index for index, _ in first_of_each(done[:2])] == [0, 1]

@@ -195,10 +195,14 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
 
 
 def first_of_each(done: list[dict]) -> list[tuple[int, dict]]:
-    """The first success and the first failure, by episode."""
+    """The first success and the first failure, by episode. A success that took no action (an
+    episode that starts within tolerance of its goal: 0-2 of 50 on the line tracer) shows nothing
+    of the plan, so the first one that acted is preferred."""
     found = {}
     for index, result in enumerate(done):
-        found.setdefault(result["success"], (index, result))
+        key = result["success"]
+        if key not in found or (key and not found[key][1]["actions"] and result["actions"]):
+            found[key] = (index, result)
     return [found[key] for key in (True, False) if key in found]
 
 
