@@ -15,7 +15,7 @@ from conftest import JOB_QUICK, QUICK, run_cli
 from mlflow import MlflowClient
 
 from bench.components import build
-from bench.control import act, control, first_of_each, outcome, plan_config, references
+from bench.control import act, control, first_of_each, outcome, plan_config, play, references
 from bench.planner import CEM, frame_cost
 from data.minimal import MinimalSimulator
 from models.copylast import CopyLast
@@ -29,8 +29,7 @@ def minimal(make_cfg):
 def success(world, planner: str, model=None, episodes: int = 40) -> float:
     plan = plan_config([])
     cem = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing)
-    done = [act(episode, planner, model, cem, world.action_space, plan.horizon, plan.blur, np.random.default_rng([0, i]))
-            for i, episode in enumerate(world.control_episodes(episodes, plan.context, plan.horizon, 0))]  # fmt: skip
+    done = play(world.control_episodes(episodes, plan.context, plan.horizon, plan.seed), (planner,), model, cem, world.action_space, plan)[planner]
     return float(np.mean([result["success"] for result in done]))
 
 

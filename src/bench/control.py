@@ -93,8 +93,7 @@ def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: 
     distance = simulator.distance()
     simulator.restore(start)
     executed = actions[len(episode.actions) :]
-    return {"success": distance <= episode.tolerance, "distance": distance, "plan_s": plan_s, "frames": frames, "actions": executed,
-            "goal": episode.goal, "context": len(episode.frames)}  # fmt: skip
+    return {"success": distance <= episode.tolerance, "distance": distance, "plan_s": plan_s, "frames": frames, "actions": executed, "goal": episode.goal}
 
 
 def play(episodes: Iterable[ControlEpisode], planners: tuple[str, ...], model, cem: CEM, space, plan) -> dict[str, list[dict]]:

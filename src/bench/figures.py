@@ -96,7 +96,7 @@ def control_strips(shown: list[tuple[str, dict]], space):
     columns = max(1 + len(result["frames"]) for _, result in shown)
     figure, axes = plt.subplots(len(shown), columns, figsize=(1.4 * columns, 1.5 * len(shown)), squeeze=False)
     for row, (title, result) in enumerate(shown):
-        context = result["context"]
+        context = len(result["frames"]) - len(result["actions"])
         _show(axes[row, 0], result["goal"], "goal")
         for t, frame in enumerate(result["frames"]):
             label = f"x{t} (context)" if t < context else f"x{t} after {space.describe(result['actions'][t - context])}"
