@@ -34,7 +34,7 @@ def test_afa_run_logs_everything(workdir):
     client, run = only_run(workdir)
     assert run.info.status == "FINISHED"
     tags = run.data.tags
-    assert tags["model"] == "afa" and tags["data"] == "minimal" and tags["seed"] == "0"
+    assert tags["model"] == "afa" and tags["data"] == "minimal" and tags["seed"] == "0" and tags["seeded_params"] == "data.seed"
     assert len(tags["config_hash"]) == 12 and tags["data_hash"] and tags["git_sha"]
     metrics = run.data.metrics
     for key in ("test/mse", "test/mae", "test/psnr", "test/ssim", "baseline/copylast_mse", "rollout/mse",

@@ -218,6 +218,29 @@ def test_a_setting_equal_to_the_seed_is_still_a_setting(store):
     assert "train.extrap_from_epoch" in markdown and "data.seed" not in markdown
 
 
+def test_a_param_that_follows_the_seed_is_part_of_the_seed(tmp_path):
+    """A world exported once per seed and read back (data=lerobot data.root=exports/push-${seed})
+    beside the same world trained directly: data.root takes one value per seed, and the runs name it
+    in their tag seeded_params, so the configurations are the model and data alone (not one per
+    seed), the report says what it followed, and 'lerobot / push' pairs each model's two forms."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.create_experiment("bench")
+    for data in ("push", "lerobot"):
+        for model in ("afa", "prednet"):
+            for seed in range(3):
+                params = {"seed": seed} | ({"data.root": f"exports/push-{seed}", "data.camera": "observation.image"} if data == "lerobot" else {"data.objects": 3})
+                tags = {"model": model, "data": data, "seed": str(seed), "seeded_params": "data.root,data.seed" if data == "lerobot" else "data.seed", **CLEAN, **PLATEAU}
+                add_run(client, experiment_id, params, tags, (0.01 if model == "afa" else 0.02) * (1.01 if data == "lerobot" else 1) * (1 + seed / 10))
+    folder = report.write_report(uri, "bench", tmp_path / "reports", contrasts=["lerobot / push"])
+    assert list(pd.read_csv(folder / "summary.csv").configuration) == ["afa, lerobot", "afa, push", "prednet, lerobot", "prednet, push", "copy-last (reference)"]
+    assert "`data.root` follows the seed: exports/push-0, exports/push-1, exports/push-2" in (folder / "report.md").read_text()
+    table = pd.read_csv(folder / "contrasts.csv")
+    headline = table[table.metric == "test/mse"]
+    assert list(zip(headline.A, headline.B)) == [("afa, lerobot", "afa, push"), ("prednet, lerobot", "prednet, push")]
+    assert headline.ratio.tolist() == pytest.approx([1.01, 1.01])
+
+
 def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
     """bench.control's runs are not seeds: each training run carries its latest FINISHED control
     run's control/* metrics (a FAILED one and an older one are not read), and the results table

@@ -6,7 +6,7 @@ import pytest
 from omegaconf import OmegaConf, open_dict
 
 from bench.errors import ConfigError
-from bench.tracking import check_uri, config_hash, redact, ui_command
+from bench.tracking import check_uri, config_hash, redact, seeded_params, ui_command
 
 
 def test_credentials_never_reach_the_params():
@@ -95,3 +95,13 @@ def test_data_workers_change_neither_the_data_nor_the_cache_entry(make_cfg, tmp_
     assert modules[0].workers == 1 and modules[1].workers == 2
     assert modules[0].data_hash == modules[1].data_hash and names[0] == names[1] and len(names[0]) == 3
     assert hashed(make_cfg, [*tiny, "data.workers=1"]) == hashed(make_cfg, [*tiny, "data.workers=2"])
+
+
+def test_params_that_follow_the_seed_are_named(make_cfg):
+    """Every world's data.seed follows `seed` (${seed}), as does a data.root of one export per seed
+    given as an interpolation; a plain data.root and the other keys do not."""
+    for overrides, expected in (([], ["data.seed"]), (["data=lerobot", "data.root=exports/push-${seed}"], ["data.root", "data.seed"]), (["data=lerobot", "data.root=push"], ["data.seed"])):
+        cfg = make_cfg([*overrides, "seed=3"])
+        with open_dict(cfg):
+            del cfg["hydra"]
+        assert seeded_params(cfg) == expected

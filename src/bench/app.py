@@ -30,7 +30,7 @@ from bench.metrics import Evaluation
 from bench.provenance import REUSE_MODES, code_changed, code_of, same_code, source_tags
 from bench.task import PredictionTask
 from bench.tracking import (
-    RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, latest_run, log_config, log_results, resolved_config, where_to_view,
+    RunLogger, RetryingClient, check_uri, config_hash, ensure_experiment, latest_run, log_config, log_results, resolved_config, seeded_params, where_to_view,
 )  # fmt: skip
 from models.prednet import CLOSED_LOOP_MODES
 
@@ -105,6 +105,7 @@ def choice(group: str) -> str:
 def run_tags(cfg: DictConfig) -> dict[str, str]:
     """The tags of a run that need no data: what it is, which code, and its sweep (bench.sweep)."""
     tags = {"model": choice("model"), "data": choice("data"), "seed": str(cfg.seed), "config_hash": config_hash(cfg)}
+    tags |= {"seeded_params": ",".join(seeded)} if (seeded := seeded_params(cfg)) else {}
     return tags | source_tags() | sweep.job_tags()
 
 

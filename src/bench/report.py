@@ -31,7 +31,7 @@ import pandas as pd
 
 from bench import report_plots
 from bench.render import to_html, to_markdown
-from bench.selection import Selection, column, labels, natural, select_runs, settings_of, swept_keys
+from bench.selection import Selection, column, labels, natural, seeded_keys, select_runs, settings_of, swept_keys
 from bench.stats import Interval, interval
 from bench.verdicts import BASELINE, HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines, trained
 
@@ -143,7 +143,8 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
     scored, successes = contrasts(finished, pairs), success_contrasts(finished, pairs)
 
     blocks: list = [("h1", f"Report: {selection.name}"), ("list", overview(selection, runs, finished, failed))]
-    blocks += [("h2", "What was swept"), ("list", [f"`{key}`: {', '.join(map(str, values))}" for key, values in swept_values(settings, runs, keys)])]
+    swept = [f"`{key}`: {', '.join(map(str, values))}" for key, values in swept_values(settings, runs, keys)] + following_seed(runs)
+    blocks += [("h2", "What was swept"), ("list", swept)]
     blocks += [("h2", "What was fixed"), *fixed(settings, keys)]
     blocks += [("h2", "Results"), ("p", RESULTS_NOTE), ("table", shown)]
     if not finished.empty:
@@ -275,6 +276,18 @@ def swept_values(settings: pd.DataFrame, runs: pd.DataFrame, keys: list[str]) ->
     """Each swept setting and the seed with their values, in natural order."""
     columns = [(key, settings[key]) for key in keys] + [("seed", column(runs, "params.seed"))]
     return [(key, pd.Series(column.unique()).sort_values(key=natural).tolist()) for key, column in columns]
+
+
+def following_seed(runs: pd.DataFrame) -> list[str]:
+    """A line for each param that follows the seed with values of its own (data.root of one export
+    per seed; data.seed, the seed itself, goes unsaid)."""
+    lines = []
+    for key in seeded_keys(runs):
+        values = column(runs, f"params.{key}")
+        values = values[values != ""]  # the runs of another world may not have the key
+        if (values != column(runs, "params.seed")[values.index]).any():
+            lines.append(f"`{key}` follows the seed: {', '.join(sorted(values.unique(), key=str))}")
+    return lines
 
 
 def fixed(settings: pd.DataFrame, keys: list[str]) -> list:

@@ -122,20 +122,28 @@ def training_runs(selection: Selection, controls: pd.DataFrame) -> Selection:
 
 def settings_of(runs: pd.DataFrame) -> pd.DataFrame:
     """What a run was asked to do: the `model` and `data` choices and every param, without the seed,
-    params that copy it (data.seed), keys that never change a result (tracking.*, threads, ...) and
-    the model's logged deviations (reported on their own)."""
+    params that follow it (tag `seeded_params`: data.seed, a data.root of one export per seed; in
+    runs older than the tag, a `.seed` equal to it), keys that never change a result (tracking.*,
+    threads, ...) and the model's logged deviations (reported on their own)."""
     from bench.tracking import UNHASHED_KEYS  # lazily: bench.tracking imports lightning
 
     params = runs.filter(like="params.", axis=1).rename(columns=lambda column: column.removeprefix("params.")).fillna("")
     unhashed = lambda key: any(key == name or key.startswith(name + ".") for name in UNHASHED_KEYS)  # noqa: E731
+    seeded = seeded_keys(runs)
     keep = [
         key for key in params
-        if key != "seed" and not unhashed(key) and key.split(".")[0] != "deviation" and not (key.endswith(".seed") and (params[key] == params["seed"]).all())
+        if key != "seed" and key not in seeded and not unhashed(key) and key.split(".")[0] != "deviation"
+        and not (key.endswith(".seed") and (params[key] == params["seed"]).all())
     ]  # fmt: skip
     settings = params[keep].copy()
     settings.insert(0, "data", column(runs, "tags.data"))
     settings.insert(0, "model", column(runs, "tags.model"))
     return settings
+
+
+def seeded_keys(runs: pd.DataFrame) -> list[str]:
+    """The params that follow the seed in any of the runs (tag `seeded_params`, bench.tracking)."""
+    return sorted({key for keys in column(runs, "tags.seeded_params") for key in keys.split(",") if key})
 
 
 def swept_keys(settings: pd.DataFrame) -> list[str]:

@@ -253,6 +253,17 @@ def config_hash(cfg: DictConfig) -> str:
     return hashlib.sha256(json.dumps(container, sort_keys=True).encode()).hexdigest()[:12]
 
 
+def seeded_params(cfg: DictConfig) -> list[str]:
+    """The params that follow `seed` (`data.seed: ${seed}`, or `data.root=exports/push-${seed}`):
+    those whose resolved value changes when the seed does. A report counts them as part of the seed,
+    not as settings that tell configurations apart (tag `seeded_params`)."""
+    if not isinstance(cfg.get("seed"), int):
+        return []
+    flat = lambda config: pd.json_normalize(resolved_config(config), sep=".").iloc[0].to_dict()  # noqa: E731
+    mine, other = flat(cfg), flat(OmegaConf.merge(cfg, {"seed": cfg.seed + 1}))
+    return sorted(key for key in mine if key != "seed" and str(mine[key]) != str(other.get(key)))
+
+
 def latest_run(client: RetryingClient, experiment_id: str, config_hash: str):
     """The newest run of this configuration in the experiment, or None: the one a rerun skips to,
     resumes or replaces (checkpoints/<config_hash>/ holds its checkpoints)."""
