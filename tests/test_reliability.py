@@ -10,9 +10,13 @@ import time
 
 import pandas as pd
 import pytest
+import torch
+from lightning.pytorch.callbacks import Timer
 from mlflow.tracking import MlflowClient
 
 from bench import tracking
+from bench.app import fit, prepare, task_of
+from bench.cores import SharedCores
 from conftest import QUICK, run_cli
 
 # Three short epochs, so that a kill can land after a checkpoint and before the end.
@@ -68,6 +72,22 @@ def test_kill_9_then_rerun_resumes_into_the_same_run(workdir, tmp_path_factory):
     (run,) = runs(workdir)
     assert run.info.status == "FINISHED"
     assert run.data.metrics["test/mse"] == pytest.approx(expected, abs=1e-6)
+
+
+def test_a_resumed_run_counts_the_training_time_before_its_kill(make_cfg, workdir):
+    """train_time_s is Lightning's Timer, whose elapsed time every checkpoint keeps: a fit resumed
+    from last.ckpt adds the seconds the first one trained to its own (it counted its own only)."""
+    first_cfg, second_cfg = (make_cfg(["model=afa", *EPOCHS[:-1], f"trainer.max_epochs={epochs}"]) for epochs in (1, 3))
+    datamodule, model = prepare(first_cfg)
+    with SharedCores(1) as cores:
+        fit(first_cfg, datamodule, task_of(first_cfg, datamodule, model), workdir, None, False, cores)
+        saved = next(state for key, state in torch.load(workdir / "last.ckpt", weights_only=False)["callbacks"].items() if key.startswith("Timer"))
+        before = saved["time_elapsed"]["train"]
+        started = time.perf_counter()
+        trainer, *_, seconds = fit(second_cfg, datamodule, task_of(second_cfg, datamodule, model), workdir, workdir / "last.ckpt", False, cores)
+        wall = time.perf_counter() - started
+    assert trainer.current_epoch == 3 and any(isinstance(callback, Timer) for callback in trainer.callbacks)
+    assert before > 0 and wall < seconds <= before + wall
 
 
 def test_non_finite_loss_fails_the_run(workdir):

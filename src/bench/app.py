@@ -17,7 +17,7 @@ from filelock import FileLock, Timeout
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from lightning.fabric.utilities.throughput import measure_flops
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.callbacks import ModelCheckpoint, Timer
 from mlflow.entities import Param, RunTag
 from omegaconf import DictConfig, OmegaConf
 
@@ -158,13 +158,18 @@ def train(cfg: DictConfig) -> dict[str, float]:
         return train_sharing(cfg, cores)
 
 
+def task_of(cfg: DictConfig, datamodule, model) -> PredictionTask:
+    """The LightningModule that trains and scores `model` on `datamodule` by cfg's optim, train and eval."""
+    evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets)
+    return PredictionTask(model, instantiate(cfg.optim), evaluation, cfg.train.extrap_start, cfg.train.extrap_from_epoch)
+
+
 def train_sharing(cfg: DictConfig, cores: SharedCores) -> dict[str, float]:
     """train() with its share of the cores: set up, then follow rank zero or be the run."""
     uri = cfg.tracking.uri
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     datamodule, model = prepare(cfg)
-    evaluation = Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets)
-    task = PredictionTask(model, instantiate(cfg.optim), evaluation, cfg.train.extrap_start, cfg.train.extrap_from_epoch)
+    task = task_of(cfg, datamodule, model)
     if not ranks.is_leader():
         return follow(cfg, datamodule, task, cores)
     log.info("torch threads %d: %s", cores.threads, cores.why)
@@ -256,13 +261,16 @@ def fit(cfg, datamodule, task: PredictionTask, checkpoints: Path, resume: Path |
     # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
     checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
     plateau = PlateauStopping(cfg.train.patience, cfg.train.min_delta) if cfg.train.patience is not None else None
-    callbacks = [cores, throughput, checkpoint, ValidateAtMaxSteps(), *([plateau] if plateau else []), *([] if progress_bar(cfg) else [EpochLines()])]
+    # Lightning's Timer keeps the training time in every checkpoint, so a resumed run counts the
+    # time before its kill too; trainer.max_time brings Lightning's own Timer instead.
+    timer = [Timer()] if cfg.trainer.get("max_time") is None else []
+    callbacks = [cores, throughput, checkpoint, ValidateAtMaxSteps(), *timer, *([plateau] if plateau else []), *([] if progress_bar(cfg) else [EpochLines()])]
     trainer = build("trainer", cfg.trainer, logger=logger, callbacks=callbacks, enable_progress_bar=progress_bar(cfg))
-    started = time.perf_counter()
     if any(p.requires_grad for p in task.model.parameters()):  # copy-last has nothing to train
         with ranks.launching():
             trainer.fit(task, datamodule=datamodule, ckpt_path=resume)
-    return trainer, checkpoint, plateau, throughput, time.perf_counter() - started
+    (timer,) = (callback for callback in trainer.callbacks if isinstance(callback, Timer))
+    return trainer, checkpoint, plateau, throughput, timer.time_elapsed("train")  # before test(), which reloads best.ckpt's states
 
 
 def progress_bar(cfg) -> bool:
