@@ -263,8 +263,8 @@ def fit(cfg, datamodule, task: PredictionTask, checkpoints: Path, resume: Path |
     plateau = PlateauStopping(cfg.train.patience, cfg.train.min_delta) if cfg.train.patience is not None else None
     # Lightning's Timer keeps the training time in every checkpoint, so a resumed run counts the
     # time before its kill too; trainer.max_time brings Lightning's own Timer instead.
-    timer = [Timer()] if cfg.trainer.get("max_time") is None else []
-    callbacks = [cores, throughput, checkpoint, ValidateAtMaxSteps(), *timer, *([plateau] if plateau else []), *([] if progress_bar(cfg) else [EpochLines()])]
+    timers = [Timer()] if cfg.trainer.get("max_time") is None else []
+    callbacks = [cores, throughput, checkpoint, ValidateAtMaxSteps(), *timers, *([plateau] if plateau else []), *([] if progress_bar(cfg) else [EpochLines()])]
     trainer = build("trainer", cfg.trainer, logger=logger, callbacks=callbacks, enable_progress_bar=progress_bar(cfg))
     if any(p.requires_grad for p in task.model.parameters()):  # copy-last has nothing to train
         with ranks.launching():

@@ -259,8 +259,7 @@ def seeded_params(cfg: DictConfig) -> list[str]:
     not as settings that tell configurations apart (tag `seeded_params`)."""
     if not isinstance(cfg.get("seed"), int):
         return []
-    flat = lambda config: pd.json_normalize(resolved_config(config), sep=".").iloc[0].to_dict()  # noqa: E731
-    mine, other = flat(cfg), flat(OmegaConf.merge(cfg, {"seed": cfg.seed + 1}))
+    mine, other = flat_params(resolved_config(cfg)), flat_params(resolved_config(OmegaConf.merge(cfg, {"seed": cfg.seed + 1})))
     return sorted(key for key in mine if key != "seed" and str(mine[key]) != str(other.get(key)))
 
 
@@ -302,12 +301,16 @@ def resolved_config(cfg: DictConfig) -> dict:
     return container
 
 
+def flat_params(container: dict) -> dict:
+    """A resolved config as params named like overrides: {"model.num_gu": 2, ...}."""
+    return pd.json_normalize(container, sep=".").iloc[0].to_dict()
+
+
 def log_config(client: RetryingClient, run_id: str, cfg: DictConfig) -> None:
     """The resolved config as an artifact and as params named like overrides (model.num_gu)."""
     container = resolved_config(cfg)
     client.log_text(run_id, OmegaConf.to_yaml(OmegaConf.create(container)), "config.yaml")
-    flat = pd.json_normalize(container, sep=".").iloc[0].to_dict()
-    params = [Param(key, str(value)[:6000]) for key, value in sorted(flat.items())]
+    params = [Param(key, str(value)[:6000]) for key, value in sorted(flat_params(container).items())]
     for start in range(0, len(params), 100):  # MLflow's limit per call
         client.log_batch(run_id, params=params[start : start + 100])
 
