@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from conftest import assert_same
-from data import cache, episodes, linetracer
+from data import cache, episodes, linetracer, linetracer_scene
 from data.datamodule import SPLITS
 from data.linetracer import LineTracerDataModule
 
@@ -88,8 +88,8 @@ def test_counterfactual_frames_follow_another_action(generated, tmp_path, monkey
 
 
 def test_probe_with_the_factual_action_replays_it_exactly():
-    track = linetracer.Track.random("ellipse", np.random.default_rng(0))
-    with linetracer.Simulator(8, 12, 2) as sim:
+    track = linetracer_scene.Track.random("ellipse", np.random.default_rng(0))
+    with linetracer_scene.Simulator(8, 12, 2) as sim:
         sim.reset(track, *track.points[0], 0.0)
         action = np.array([0.5, 0.3])
         for _ in range(3):

@@ -11,7 +11,7 @@ import torch
 from mlflow.tracking import MlflowClient
 from PIL import Image
 
-from data import cache, episodes, push
+from data import cache, episodes, push, push_scene
 from data.datamodule import split_seed
 from data.push import PushDataModule
 from conftest import assert_same, run_cli
@@ -57,8 +57,8 @@ def test_contact_flags_mark_the_frames_a_push_made(generated):
     assert not contact[:, 0].any(), "x_0 was made by no step"
     assert 0.1 < generated.contact_share() < 0.9
     # In the simulator: the tip driven into a box touches it and moves it; in free space it does not.
-    thing = push.Thing("box", 0.03, push.COLOURS[0], 0.3)
-    with push.Simulator(16, 16, 1) as sim:
+    thing = push_scene.Thing("box", 0.03, push_scene.COLOURS[0], 0.3)
+    with push_scene.Simulator(16, 16, 1) as sim:
         sim.reset([thing], np.array([[0.0, 0.0]]), np.array([0.0]), np.array([-0.11, 0.0]))  # 6.5 cm apart
         start = sim.positions()[0]
         touched = [sim.step(np.array([1.0, 0.0])) for _ in range(5)]  # 3 cm a step
@@ -73,7 +73,7 @@ def test_moved_flags_mark_the_frames_in_which_a_step_moved_an_object(generated, 
     +-VIEW/2 before or after) by more than MOVED in the table plane. The objects' positions are
     recorded here around every step of the episodes (not reset's settling steps, not the probes)."""
     steps, busy = [], []  # steps: per episode, (before, after) of each step
-    step, reset, probe = push.Simulator.step, push.Simulator.reset, push.Simulator.probe
+    step, reset, probe = push_scene.Simulator.step, push_scene.Simulator.reset, push_scene.Simulator.probe
 
     def recorded_step(self, action):
         before = self.positions()
@@ -93,9 +93,9 @@ def test_moved_flags_mark_the_frames_in_which_a_step_moved_an_object(generated, 
                     steps.append([])
         return run
 
-    monkeypatch.setattr(push.Simulator, "step", recorded_step)
-    monkeypatch.setattr(push.Simulator, "reset", unrecorded(reset, new_episode=True))
-    monkeypatch.setattr(push.Simulator, "probe", unrecorded(probe))
+    monkeypatch.setattr(push_scene.Simulator, "step", recorded_step)
+    monkeypatch.setattr(push_scene.Simulator, "reset", unrecorded(reset, new_episode=True))
+    monkeypatch.setattr(push_scene.Simulator, "probe", unrecorded(probe))
     module = tiny(tmp_path)  # workers=1: the episodes run in this process
     module.setup()
     flags = torch.cat([module.episode_data[split]["subset/moved"] for split in ("train", "val", "test")]).numpy()
@@ -103,8 +103,8 @@ def test_moved_flags_mark_the_frames_in_which_a_step_moved_an_object(generated, 
     expected = np.zeros_like(flags)
     for e, episode in enumerate(steps):
         for t, (before, after) in enumerate(episode[:-1]):  # step t makes x_{t+1}; the last makes no frame
-            seen = (np.abs(before) <= push.VIEW / 2).all(axis=1) | (np.abs(after) <= push.VIEW / 2).all(axis=1)
-            expected[e, t + 1] = bool((np.linalg.norm(after - before, axis=1)[seen] > push.MOVED).any())
+            seen = (np.abs(before) <= push_scene.VIEW / 2).all(axis=1) | (np.abs(after) <= push_scene.VIEW / 2).all(axis=1)
+            expected[e, t + 1] = bool((np.linalg.norm(after - before, axis=1)[seen] > push_scene.MOVED).any())
     assert expected.any() and not expected.all()
     assert np.array_equal(flags, expected), f"{(flags != expected).sum()} of {flags.size} flags differ"
     for split in module.splits:  # recording changed nothing
@@ -116,43 +116,43 @@ def test_moved_flags_mark_the_frames_in_which_a_step_moved_an_object(generated, 
 def test_moved_and_contact_are_different_subsets():
     """Neither holds the other: a touch in passing moves nothing, and an object sliding on after a
     push moves with no touch (12% and 3% of the default world's frames at seed 0)."""
-    thing = push.Thing("box", 0.03, push.COLOURS[0], 0.3)
-    with push.Simulator(16, 16, 1) as sim:
+    thing = push_scene.Thing("box", 0.03, push_scene.COLOURS[0], 0.3)
+    with push_scene.Simulator(16, 16, 1) as sim:
         sim.reset([thing], np.array([[0.0, 0.0]]), np.array([0.0]), np.array([-0.046, -0.09]))  # 1 mm from the box's side
         grazes = []
         for _ in range(6):  # the tip slides past the box along +y
             before = sim.positions()
-            grazes.append((sim.step(np.array([0.0, 1.0])), push.displacement(before, sim.positions())))
+            grazes.append((sim.step(np.array([0.0, 1.0])), push_scene.displacement(before, sim.positions())))
         assert any(touched for touched, _ in grazes), "it touches the box"
-        assert max(moved for _, moved in grazes) < push.MOVED / 10, "and moves it by less than a tenth of MOVED"
+        assert max(moved for _, moved in grazes) < push_scene.MOVED / 10, "and moves it by less than a tenth of MOVED"
         sim.reset([thing], np.array([[0.0, 0.0]]), np.array([0.0]), np.array([-0.1, -0.1]))
         pybullet.resetBaseVelocity(sim.objects[0], [0.5, 0.0, 0.0], physicsClientId=sim.client)  # flung by a push
         before = sim.positions()
         assert not sim.step(np.zeros(2)), "the tip stands still, away from the box"
-        assert push.displacement(before, sim.positions()) > 3 * push.MOVED, "the box slides on"
-    assert push.displacement(np.array([[0.25, 0.0], [0.0, 0.0]]), np.array([[0.35, 0.0], [0.0, 0.001]])) == pytest.approx(0.001), "out of view: not counted"
+        assert push_scene.displacement(before, sim.positions()) > 3 * push_scene.MOVED, "the box slides on"
+    assert push_scene.displacement(np.array([[0.25, 0.0], [0.0, 0.0]]), np.array([[0.35, 0.0], [0.0, 0.001]])) == pytest.approx(0.001), "out of view: not counted"
 
 
-@pytest.mark.parametrize("count", [3, push.MAX_OBJECTS])
+@pytest.mark.parametrize("count", [3, push_scene.MAX_OBJECTS])
 def test_objects_are_placed_apart_inside_the_tray(count):
     # Seed 567 with 3 objects puts the first two where the third has no room (placed again, not a hang).
     for seed in (*range(50), 567):
-        things, positions, _, tip = push.place(count, np.random.default_rng(seed))
-        circles = [*zip(positions, [thing.radius for thing in things]), (tip, push.PUSHER_RADIUS)]
+        things, positions, _, tip = push_scene.place(count, np.random.default_rng(seed))
+        circles = [*zip(positions, [thing.radius for thing in things]), (tip, push_scene.PUSHER_RADIUS)]
         for i, (centre, radius) in enumerate(circles):
-            assert np.abs(centre).max() + radius <= push.TRAY, (seed, i)
+            assert np.abs(centre).max() + radius <= push_scene.TRAY, (seed, i)
             assert all(np.linalg.norm(centre - other) > radius + r for other, r in circles[:i]), (seed, i)
         assert len({thing.colour for thing in things}) == count
 
 
 def test_the_action_moves_the_tip_as_commanded():
-    with push.Simulator(16, 16, 1) as sim:
-        sim.reset([push.Thing("cylinder", 0.03, push.COLOURS[1], 0.3)], np.array([[0.12, 0.12]]), np.array([0.0]), np.array([-0.05, -0.05]))
+    with push_scene.Simulator(16, 16, 1) as sim:
+        sim.reset([push_scene.Thing("cylinder", 0.03, push_scene.COLOURS[1], 0.3)], np.array([[0.12, 0.12]]), np.array([0.0]), np.array([-0.05, -0.05]))
         start = sim.tip()
         sim.step(np.array([0.5, -1.0]))
-        moved = (sim.tip() - start) / push.MAX_STEP
+        moved = (sim.tip() - start) / push_scene.MAX_STEP
         assert np.allclose(moved, [0.5, -1.0], atol=0.15), moved
-        pixel = push.pixels(sim.tip(), 16, 16)
+        pixel = push_scene.pixels(sim.tip(), 16, 16)
         assert 0 <= pixel[0] < 16 and 0 <= pixel[1] < 16
 
 
@@ -221,7 +221,7 @@ def test_example_has_arrows_from_the_tip(generated):
     assert torch.equal(example["frames"], generated.splits["test"]["frames"][0])
     tip = generated.episode_data["test"]["tip"][0, :6]
     assert torch.equal(example["arrows"][:, :2], tip)
-    scale = 16 / push.VIEW * push.MAX_STEP
+    scale = 16 / push_scene.VIEW * push_scene.MAX_STEP
     assert torch.allclose(example["arrows"][:, 2], example["actions"][:, 0] * scale)
     assert torch.allclose(example["arrows"][:, 3], -example["actions"][:, 1] * scale), "image rows run down, y runs up"
 
@@ -271,20 +271,20 @@ def test_a_run_on_the_push_world_logs_the_contact_error_and_colour_strips(workdi
 
 
 def test_no_object_leaves_the_tray():
-    """The servos are force-limited (push.JOINT_FORCE): a push that pins an object against the rim
+    """The servos are force-limited (push_scene.JOINT_FORCE): a push that pins an object against the rim
     stalls instead of squeezing it over. Physics only (no frames), the first 40 training episodes of
     seed 0 as run_episode steps them; with the old 200 N m, 10 of them lost an object."""
     settings = PushDataModule(cache_dir="unused").episode_settings()
     lost = []
     for index in range(40):
         scene_rng, policy_rng, _ = (np.random.default_rng(s) for s in np.random.SeedSequence([split_seed(0, "train"), index]).spawn(3))
-        things, positions, yaws, tip = push.place(settings.objects, scene_rng)
+        things, positions, yaws, tip = push_scene.place(settings.objects, scene_rng)
         policy = push.Pusher(things, settings.noise_std, settings.noise_corr, settings.switch_prob, policy_rng)
-        with push.Simulator(8, 8, 1) as sim:
+        with push_scene.Simulator(8, 8, 1) as sim:
             sim.reset(things, positions, yaws, tip)
             for _ in range(settings.length):
                 sim.step(policy(sim.tip(), sim.positions()))
-                if np.abs(sim.positions()).max() > push.TRAY:  # an object's centre beyond the rim's inner face
+                if np.abs(sim.positions()).max() > push_scene.TRAY:  # an object's centre beyond the rim's inner face
                     lost.append(index)
                     break
     assert lost == []

@@ -5,8 +5,8 @@
 # effector divided by 3 cm, in [-1, 1] (x to the image's right, y to its top). Every run also
 # logs test/mse_contact, the error on the frames that a push made (the pusher touched an object),
 # and test/mse_moved, on the frames in which an object in view moved more than 3 mm (push.MOVED).
-# Measured at seed 0 (frames x_t, t >= 1): contact train 61.5%, val 60.9%, test 60.5%; moved 52.2%,
-# 49.0%, 55.4% (3% of frames moved with no touch, 12% touched and moved nothing).
+# Measured at seed 0 (frames x_t, t >= 1): contact train 64.6%, val 66.9%, test 65.5%; moved 48.0%,
+# 52.4%, 47.8% (of train frames 2.1% moved with no touch, 18.8% touched and moved nothing).
 # The first run generates every split (7,920 frames, about 40 s with 2 workers) and caches it.
 _target_: data.push.PushDataModule
 height: 32                # frame rows (the camera sees 0.40 m of table); 64 works too (height = width)

@@ -19,7 +19,8 @@ import torch
 
 from data.control import ControlEpisode
 from data.episodes import BulletSimulator, cut
-from data.linetracer import SETTLE_STEPS, Driver, EpisodeSettings, Simulator, Track
+from data.linetracer import SETTLE_STEPS, Driver, EpisodeSettings
+from data.linetracer_scene import Simulator, Track
 
 TOLERANCE = 0.5  # cm
 YAW_TOLERANCE = 3.0  # degrees

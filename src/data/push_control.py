@@ -18,7 +18,8 @@ import torch
 
 from data.control import ControlEpisode
 from data.episodes import BulletSimulator, cut
-from data.push import EpisodeSettings, Pusher, Simulator, place
+from data.push import EpisodeSettings, Pusher
+from data.push_scene import Simulator, place
 
 GOAL_PUSH = 0.02  # m: an episode's goal moves some object by more than this
 TOLERANCE = 1.0  # cm
