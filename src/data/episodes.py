@@ -191,6 +191,31 @@ class EpisodeDataModule(SequenceDataModule):
         return windows(tensors, self.seq_len, self.stride)
 
 
+class BulletScene:
+    """A PyBullet world in DIRECT mode (headless) that renders `height` x `width` frames, drawn
+    `supersample` times larger and box-averaged down. A world's Simulator subclasses it with its
+    `reset`, `step` and `render`. Use as a context manager: it owns a physics client."""
+
+    def __init__(self, height: int, width: int, supersample: int):
+        self.height, self.width, self.supersample = height, width, supersample
+        self.client = pybullet.connect(pybullet.DIRECT)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        pybullet.disconnect(self.client)
+
+    def probe(self, action: np.ndarray) -> np.ndarray:
+        """The frame that `action` would produce from the current state, which is left unchanged."""
+        state = pybullet.saveState(physicsClientId=self.client)
+        self.step(action)
+        frame = self.render()
+        pybullet.restoreState(state, physicsClientId=self.client)
+        pybullet.removeState(state, physicsClientId=self.client)
+        return frame
+
+
 class BulletSimulator:
     """A PyBullet world as a control Simulator (data/control.py): acts through the world's own
     `step`, saves and restores PyBullet's in-memory states; a world adds `observe` and `distance`."""

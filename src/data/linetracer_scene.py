@@ -14,6 +14,8 @@ import numpy as np
 import pybullet
 from PIL import Image, ImageDraw
 
+from data.episodes import BulletScene
+
 ASSETS = Path(__file__).parent / "assets"
 
 # Time and actuation
@@ -137,25 +139,21 @@ def yaw_quaternion(yaw: float) -> list[float]:
     return [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]
 
 
-class Simulator:
-    """One PyBullet world in DIRECT mode: a textured floor and the line-tracer robot.
+class Simulator(BulletScene):
+    """A textured floor and the line-tracer robot.
 
     Use as a context manager; it owns a physics client and a folder for the floor's texture.
     """
 
     def __init__(self, height: int, width: int, supersample: int):
-        self.height, self.width, self.supersample = height, width, supersample
-        self.client = pybullet.connect(pybullet.DIRECT)
+        super().__init__(height, width, supersample)
         self.folder = tempfile.TemporaryDirectory(prefix="linetracer-")
         # Square pixels; the vertical field of view spans the rows, which run forward.
         fov = np.degrees(2 * np.arctan(VIEW_LENGTH / 2 / CAMERA_HEIGHT))
         self.projection = pybullet.computeProjectionMatrixFOV(fov, width / height, 0.01, 1.0, physicsClientId=self.client)
 
-    def __enter__(self) -> Simulator:
-        return self
-
     def __exit__(self, *exc_info) -> None:
-        pybullet.disconnect(self.client)
+        super().__exit__(*exc_info)
         self.folder.cleanup()
 
     def reset(self, track: Track, x: float, y: float, yaw: float) -> None:
@@ -232,12 +230,3 @@ class Simulator:
         )
         grey = np.reshape(rgba, (self.height * s, self.width * s, 4))[..., :3].mean(axis=-1) / 255.0
         return grey.reshape(self.height, s, self.width, s).mean(axis=(1, 3)).astype(np.float32)
-
-    def probe(self, action: np.ndarray) -> np.ndarray:
-        """The frame that `action` would produce from the current state, which is left unchanged."""
-        state = pybullet.saveState(physicsClientId=self.client)
-        self.step(action)
-        frame = self.render()
-        pybullet.restoreState(state, physicsClientId=self.client)
-        pybullet.removeState(state, physicsClientId=self.client)
-        return frame

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pybullet
 
+from data.episodes import BulletScene
+
 ASSETS = Path(__file__).parent / "assets"
 
 # Time and actuation
@@ -103,22 +105,15 @@ def yaw_quaternion(yaw: float) -> list[float]:
     return [0.0, 0.0, float(np.sin(yaw / 2)), float(np.cos(yaw / 2))]
 
 
-class Simulator:
-    """One PyBullet world in DIRECT mode: the tray, its objects and the arm. Use as a context manager."""
+class Simulator(BulletScene):
+    """The tray, its objects and the arm. Use as a context manager."""
 
     def __init__(self, height: int, width: int, supersample: int):
-        self.height, self.width, self.supersample = height, width, supersample
-        self.client = pybullet.connect(pybullet.DIRECT)
+        super().__init__(height, width, supersample)
         c = self.client
         fov = np.degrees(2 * np.arctan(VIEW / 2 / CAMERA_HEIGHT))  # across the rows; square pixels
         self.projection = pybullet.computeProjectionMatrixFOV(fov, width / height, 0.1, 2.0, physicsClientId=c)
         self.view = pybullet.computeViewMatrix([0, 0, CAMERA_HEIGHT], [0, 0, 0], [0, 1, 0], physicsClientId=c)
-
-    def __enter__(self) -> Simulator:
-        return self
-
-    def __exit__(self, *exc_info) -> None:
-        pybullet.disconnect(self.client)
 
     def _static_box(self, centre, half_extents, colour) -> None:
         c = self.client
@@ -212,15 +207,6 @@ class Simulator:
         )
         rgb = np.reshape(rgba, (self.height * s, self.width * s, 4))[..., :3] / 255.0
         return rgb.reshape(self.height, s, self.width, s, 3).mean(axis=(1, 3)).transpose(2, 0, 1).astype(np.float32)
-
-    def probe(self, action: np.ndarray) -> np.ndarray:
-        """The frame that `action` would produce from the current state, which is left unchanged."""
-        state = pybullet.saveState(physicsClientId=self.client)
-        self.step(action)
-        frame = self.render()
-        pybullet.restoreState(state, physicsClientId=self.client)
-        pybullet.removeState(state, physicsClientId=self.client)
-        return frame
 
 
 def displacement(before: np.ndarray, after: np.ndarray) -> float:
