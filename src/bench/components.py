@@ -1,5 +1,6 @@
 """Building a model, a world or a Trainer from its config node, telling the user's bad settings
-(one line, exit code 2) from bugs (a traceback)."""
+(one line, exit code 2) from bugs (a traceback); the checks of a run's own keys and of the settings
+that involve several components."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from hydra.utils import get_object, instantiate
 from omegaconf import DictConfig
 
 from bench.errors import ConfigError
+from bench.provenance import REUSE_MODES
 from data import SettingError as DataSettingError
 from models import SettingError as ModelSettingError
 
@@ -76,3 +78,50 @@ def set_up(datamodule) -> None:
         datamodule.setup()
     except DataSettingError as error:
         raise ConfigError.from_component("data", error) from error
+
+
+def check_run_keys(cfg: DictConfig) -> None:
+    """The top-level keys of conf/config.yaml, before any of them is used."""
+    seed, threads, force, reuse = cfg.seed, cfg.threads, cfg.force, cfg.reuse
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise ConfigError(f"seed={seed!r} is invalid: use a whole number from 0 to {2**32 - 1}, e.g. seed=0")
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ConfigError(f"threads={threads!r} is invalid: use a whole number of torch threads (1 or more), or threads=null for torch's default")
+    if not isinstance(force, bool):
+        raise ConfigError(f"force={force!r} is invalid: use force=true to rerun a FINISHED configuration, or force=false")
+    if reuse not in REUSE_MODES:
+        raise ConfigError(
+            f"reuse={reuse!r} is unknown: use reuse=same_code (skip to or resume only a run of this code_version) "
+            "or reuse=any_code (any earlier run of the configuration, whatever its code)"
+        )
+
+
+def check_settings(cfg: DictConfig, datamodule, model) -> None:
+    """Harness-level settings that involve more than one component."""
+    seq_len = datamodule.seq_len
+    if not 1 <= cfg.eval.context < seq_len:
+        raise ConfigError(f"eval.context={cfg.eval.context} must be at least 1 and below data.seq_len={seq_len}: lower eval.context")
+    if cfg.eval.horizon < 1 or cfg.eval.context + cfg.eval.horizon > seq_len:
+        raise ConfigError(
+            f"eval.horizon={cfg.eval.horizon} needs 1 <= horizon and data.seq_len >= eval.context + eval.horizon "
+            f"({cfg.eval.context} + {cfg.eval.horizon} > {seq_len}): lower eval.horizon or raise data.seq_len"
+        )
+    extrap_start, from_epoch = cfg.train.extrap_start, cfg.train.extrap_from_epoch
+    if extrap_start is not None and not 1 <= extrap_start < seq_len:
+        raise ConfigError(
+            f"train.extrap_start={extrap_start} must be at least 1 and below data.seq_len={seq_len}: "
+            f"use the number of true frames before the closed loop, e.g. train.extrap_start={cfg.eval.context}, or null"
+        )
+    if not isinstance(from_epoch, int) or from_epoch < 0:
+        raise ConfigError(f"train.extrap_from_epoch={from_epoch} is invalid: use 0 or more one-step epochs before closed-loop training")
+    patience, min_delta = cfg.train.patience, cfg.train.min_delta
+    if patience is not None and (isinstance(patience, bool) or not isinstance(patience, int) or patience < 1):
+        raise ConfigError(f"train.patience={patience!r} is invalid: use a whole number of validations (1 or more), or null for no early stopping")
+    if isinstance(min_delta, bool) or not isinstance(min_delta, (int, float)) or not 0 <= min_delta < 1:
+        raise ConfigError(f"train.min_delta={min_delta!r} is invalid: use a relative improvement in [0, 1), e.g. 0.01 for 1%")
+    if not cfg.optim.lr > 0:
+        raise ConfigError(f"optim.lr={cfg.optim.lr} is invalid: use a positive learning rate such as 0.001")
+    channels = getattr(model, "channels", None)  # models without inputs of their own (copy-last) have none
+    if channels is not None and channels != datamodule.channels:
+        key = "model.stack_sizes[0]" if hasattr(model, "stack_sizes") else "model.channels"
+        raise ConfigError(f"{key}={channels} must equal the data's channel count ({datamodule.channels}): set {key}={datamodule.channels}")

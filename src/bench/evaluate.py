@@ -24,7 +24,8 @@ from mlflow.exceptions import MlflowException
 from omegaconf import OmegaConf
 
 from bench import lineage, quiet
-from bench.app import check_settings, log_artifacts, print_results, test, tester
+from bench.app import log_artifacts, print_results, test, tester
+from bench.components import check_settings
 from bench.components import build, set_up
 from bench.errors import ConfigError
 from bench.metrics import Evaluation
