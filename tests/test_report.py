@@ -158,9 +158,26 @@ def test_reevaluations_are_not_seeds(store):
     here on another draw of the data) and says so; the sweep's reused run of sweep s11 stays out."""
     uri, _, _, tmp_path = store
     summary = pd.read_csv(report.write_report(uri, "bench", tmp_path / "reports") / "summary.csv").set_index("configuration")
-    assert summary.loc["num_gu=2", "n"] == 6  # five seeds of s1 and the other sweep's run; not the re-evaluation
+    assert summary.loc["num_gu=2", "n"] == 5  # seeds 0-4, not the re-evaluation
     markdown = (tmp_path / "reports" / "bench" / "report.md").read_text()
     assert "Left out: 1 re-evaluations of trained models (`bench.evaluate`, tag `evaluates_run`)" in markdown
+
+
+def test_a_seed_run_twice_counts_once(store):
+    """Seed 0 of num_gu=2 has two finished runs in experiment `bench` (s1's, 0.004, and a later
+    sweep's, 0.5): the table, like the contrasts, counts the newest once; counted as two, the
+    geometric mean pooled both as if they were two seeds and its interval narrowed."""
+    uri, _, _, tmp_path = store
+    folder = report.write_report(uri, "bench", tmp_path / "twice")
+    summary = pd.read_csv(folder / "summary.csv").set_index("configuration")
+    values = [0.5, *GU_MSE["2"][1:]]
+    assert summary.loc["num_gu=2", "n"] == 5 and summary.loc["num_gu=2", "test/mse_centre"] == pytest.approx(scipy_stats.gmean(values))
+    against = pd.read_csv(folder / "contrasts.csv").set_index(["A", "B", "metric"]).loc[("num_gu=2", "copy-last", "test/mse")]
+    assert against.n == 5 and against.ratio == pytest.approx(math.exp(np.mean(np.log(np.array(values) / np.array([2 / 96, *COPY_LAST[1:]])))))
+    runs = pd.read_csv(folder / "results.csv")
+    older = runs[(runs.status == "FINISHED") & ~runs.counted]
+    assert list(older["test/mse"]) == [GU_MSE["2"][0]] and len(runs) == 16  # still listed
+    assert "Left out: 1 older finished runs of a configuration's seed" in (folder / "report.md").read_text()
 
 
 def test_report_by_preset_or_experiment_and_unknown_target(store, capsys):
@@ -250,12 +267,14 @@ def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
     experiment_id = client.create_experiment("bench")
     parent = client.create_run(experiment_id, run_name="c1", tags={"sweep_id": "c1", "sweep_parent": "true"}).info.run_id
     successes = {"afa": [0.9, 1.0, 0.8], "prednet": [0.2, 0.3, 0.25]}
+    latest = None  # the control run whose metrics a training run carries
     for model, shares in successes.items():
         for seed, share in enumerate(shares):
             tags = {"model": model, "data": "minimal", "seed": str(seed), "sweep_id": "c1", "mlflow.parentRunId": parent, **CLEAN, **PLATEAU}
             trained = add_run(client, experiment_id, {"seed": seed}, tags, 0.01 if model == "afa" else 0.02)
             for status, value in (("FINISHED", 0.0), ("FINISHED", share), ("FAILED", 0.5)):  # oldest first
-                controlled = client.create_run(experiment_id, tags={"model": model, "data": "minimal", "seed": str(seed), "controls_run": trained}).info.run_id
+                controlled = client.create_run(experiment_id, tags={"model": model, "data": "minimal", "seed": str(seed), "controls_run": trained, **CLEAN}).info.run_id
+                latest = controlled if (status, value) == ("FINISHED", share) else latest
                 client.log_batch(controlled, metrics=[Metric(name, value, 0, 0) for name in ("control/success", "control/random_success")]
                                  + [Metric("control/oracle_success", 1.0, 0, 0)])  # fmt: skip
                 client.set_terminated(controlled, status)
@@ -273,6 +292,10 @@ def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
     assert "Spearman's rank correlation" not in markdown  # two configurations: no rank to speak of
     (row,) = pd.read_csv(folder / "control_contrasts.csv").itertuples()
     assert (row.A, row.B, row.n) == ("afa", "prednet", 3) and row.difference == pytest.approx(0.65)
+    assert "Code: one clean commit, `abc123`, for all 6 runs and the 6 control runs of their models" in markdown
+    client.set_tag(latest, "git_sha", "abc123-dirty")  # a control run whose success the table reads came from uncommitted code
+    with pytest.raises(LookupError, match=r"MIXED\*\*: the runs and their control runs come from 2 code versions"):
+        report.write_report(uri, "c1", tmp_path / "strict", require_clean=True)
 
 
 def test_a_contrast_pairs_the_settings_that_follow_its_key():

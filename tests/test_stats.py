@@ -41,6 +41,22 @@ def test_exact_sign_flip_floor():
     assert stats.sign_flip(np.log([0.5, 0.6, 0.7, 0.8, 0.9])) == pytest.approx(0.0625)
 
 
+def test_the_same_gap_on_every_seed_is_not_p_zero():
+    """Shares move in steps of 1/episodes, so a gap can be the same on every seed: the t-test then
+    has no spread and printed p = 0 (or 3.5e-16 where the gaps differ in the 17th digit), a
+    verdict from 2 or 3 seeds. Its p is the exact one, which 3 seeds cannot push below 0.25."""
+    seeds = range(3)
+    same = stats.paired_difference(pd.Series([0.3, 0.5, 0.7], index=seeds), pd.Series([0.2, 0.4, 0.6], index=seeds))
+    assert same.difference == pytest.approx(0.1) and same.low == same.high == same.difference
+    assert same.p == same.p_exact == pytest.approx(0.25)
+    rounding = stats.paired_difference(pd.Series([0.9, 0.8]), pd.Series([0.8, 0.7]))  # gaps 0.1 and 0.09999999999999998
+    assert rounding.p == pytest.approx(0.5)
+    ratio = stats.paired(pd.Series([0.2, 0.4, 0.8]), pd.Series([0.4, 0.8, 1.6]))  # half on every seed
+    assert ratio.ratio == pytest.approx(0.5) and ratio.p == pytest.approx(0.25)
+    none = stats.paired_difference(pd.Series([0.5, 0.5]), pd.Series([0.5, 0.5]))
+    assert none.difference == 0 and none.p == 1.0
+
+
 def test_interval_of_an_error_never_goes_below_zero():
     """A normal-theory interval of these three errors is -0.011 to 0.018; on the log scale it is
     positive and holds the geometric mean."""

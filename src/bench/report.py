@@ -136,7 +136,8 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
     keys = swept_keys(settings)
     label, order = labels(settings, keys)
     runs = runs.assign(configuration=label, tags_model=column(runs, "tags.model"), tags_data=column(runs, "tags.data"))
-    finished = runs[runs.status == "FINISHED"]
+    runs["counted"] = counted(runs)
+    finished = runs[runs.counted]
     failed = runs[runs.status != "FINISHED"]
     summary, shown = results(runs, settings, keys, order)
     pairs, unmatched = expand(selection.contrasts, order, finished)
@@ -172,7 +173,7 @@ RESULTS_NOTE = (
     "Errors (MSE, MAE, rollout, cf/mse, cf/sensitivity): geometric mean over seeds with its 95% confidence interval "
     "(t interval of the mean log error, so it never goes below zero); where a value is 0 (an action-blind model's "
     "cf/sensitivity), the arithmetic mean with its t interval, cut at 0 (printed as a range). PSNR and SSIM: mean ± 95% half-width. "
-    "n = seeds that finished; `at budget` counts runs that ended on their step or epoch budget still improving. "
+    "n = seeds that finished (each counts its newest finished run); `at budget` counts runs that ended on their step or epoch budget still improving. "
     "Lower is better for MSE, higher for PSNR and SSIM; per-pixel means over t ≥ 1. The copy-last row is "
     "`baseline/copylast_mse` (x̂_t = x_{t−1} on the same test batches), one value per seed; beside a subset's "
     "`test/mse_<subset>`, copy-last on the same frames."
@@ -182,7 +183,8 @@ CONTRASTS_NOTE = (
     "seed: the ratio is the geometric mean of A's metric over B's on the same seed, with its 95% CI; p is the paired "
     "t-test on the log-ratios, beside the exact sign-flip (permutation) test of the same (its smallest possible value is "
     "2/2^n: 0.0625 at n = 5); Holm p is the t-test's p adjusted by Holm's step-down method over the family of contrasts "
-    "of that metric. A verdict says lower or higher only where Holm p < 0.05; `A lower` counts the seeds where A's "
+    "of that metric (where every seed has the same ratio, the t-test has no spread: p is then the exact p). "
+    "A verdict says lower or higher only where Holm p < 0.05; `A lower` counts the seeds where A's "
     "error is below B's. Against copy-last, test/mse uses each run's own `baseline/copylast_mse`; the other metrics "
     "use the copylast runs of the same seeds, where the sweep has them."
 )
@@ -198,7 +200,7 @@ CURVES_NOTE = (
 SUCCESS_NOTE = (
     "control/success (bench.control) is a share of episodes, where 0 and 1 are ordinary values, so its contrasts are the mean "
     "paired difference A - B over seeds with its 95% t interval, the paired t-test's p adjusted by Holm over these contrasts, "
-    "and the exact sign-flip p (at least 2/2^n: 0.25 at 3 seeds)."
+    "and the exact sign-flip p (at least 2/2^n: 0.25 at 3 seeds; where every seed has the same gap, p is the exact p)."
 )
 HEADLINE_NOTE = "Grey dots: single seeds. Bars: geometric mean and its 95% confidence interval. Dashed: copy-last."
 CLOSED_LOOP_NOTE = (
@@ -222,7 +224,10 @@ def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, f
     lines += [f"Report: `{selection.rebuilt_by}`"] if selection.rebuilt_by else []
     where = f"MLflow: `mlflow ui --backend-store-uri {portable(redact(selection.uri))}`"  # a report gets committed: no credentials
     lines.append(where + (f", parent run `{selection.parent_id}`" if selection.parent_id else ""))
-    lines.append(f"Runs: {len(runs)} ({len(finished)} finished, {len(failed)} failed or unfinished)")
+    lines.append(f"Runs: {len(runs)} ({int((runs.status == 'FINISHED').sum())} finished, {len(failed)} failed or unfinished)")
+    older = int(((runs.status == "FINISHED") & ~runs.counted).sum())
+    if older:
+        lines.append(f"Left out: {older} older finished runs of a configuration's seed (each configuration and seed counts its newest run; results.csv marks them `counted` false)")
     if selection.evaluations:
         lines.append(f"Left out: {selection.evaluations} re-evaluations of trained models (`bench.evaluate`, tag `evaluates_run`): not seeds of their own")
     if selection.controls:
@@ -251,16 +256,20 @@ def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, f
 
 
 def code_state(runs: pd.DataFrame) -> tuple[bool, str]:
-    """(whether all runs come from one clean commit, that in words for the report's header)."""
-    shas = sorted(set(column(runs, "tags.git_sha")))
+    """(whether all runs come from one clean commit, that in words for the report's header). The
+    bench.control runs whose control/* metrics a run carries (tag `controls_run`) count too: their
+    code made those numbers."""
+    controls = column(runs, "control_git_sha")
+    shas = sorted(set(column(runs, "tags.git_sha")) | set(controls[controls != ""]))
     if shas == [""] or not shas:
         return False, "**unknown** (the runs carry no git_sha)"
     listed = "`, `".join(sha or "unknown" for sha in shas)
     if len(shas) > 1:
-        return False, f"**MIXED**: the runs come from {len(shas)} code versions (`{listed}`)"
+        return False, f"**MIXED**: the runs{' and their control runs' if (controls != '').any() else ''} come from {len(shas)} code versions (`{listed}`)"
     if shas[0].endswith("-dirty") or shas[0] == "unknown":
         return False, f"**DIRTY**: `{listed}` had uncommitted changes to code or config"
-    return True, f"one clean commit, `{shas[0]}`, for all {len(runs)} runs"
+    planned = int((controls != "").sum())
+    return True, f"one clean commit, `{shas[0]}`, for all {len(runs)} runs" + (f" and the {planned} control runs of their models" if planned else "")
 
 
 def portable(uri: str) -> str:
@@ -306,9 +315,18 @@ def subsets_of(runs: pd.DataFrame) -> list[str]:
     return sorted(name.removeprefix("metrics.") for name in runs.columns if name.startswith("metrics.test/mse_") and name != "metrics.test/mse_t")
 
 
+def counted(runs: pd.DataFrame) -> pd.Series:
+    """Whether a run is one of the report's numbers: the newest FINISHED run of each configuration
+    and seed. An older one (a configuration rerun with force=true, or by newer code in an
+    experiment-level report) would count its seed twice in the table, as if it were another seed."""
+    finished = runs[runs.status == "FINISHED"].sort_values("start_time")
+    newest = finished.drop_duplicates(["configuration", "params.seed"], keep="last").index
+    return pd.Series(runs.index.isin(newest), index=runs.index)
+
+
 def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """The per-configuration table twice: numeric (summary.csv) and as text for the report; copy-last last."""
-    finished = runs[runs.status == "FINISHED"]
+    finished = runs[runs.counted]
     subsets = subsets_of(runs)
     controlled = [metric for metric in CONTROL_METRICS if f"metrics.{metric}" in runs]
     metrics = [TABLE_METRICS[0], *subsets, *TABLE_METRICS[1:-2], *controlled, *TABLE_METRICS[-2:]]
@@ -317,7 +335,7 @@ def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: 
         mine = runs.configuration == label
         done = finished[finished.configuration == label]
         setting = {key: settings.loc[mine, key].iloc[0] for key in keys}
-        failed = int(mine.sum()) - len(done)
+        failed = int((mine & (runs.status != "FINISHED")).sum())
         budget = int((done.stopping != "").sum() - done.stopping.str.startswith("plateau").sum())
         row = {"configuration": label, **setting, "n": len(done), "failed": failed, "at_budget": budget}
         text = {**(setting or {"configuration": label}), "n": f"{len(done)}" + (f" ({budget} at budget)" if budget else "") + (f" (+{failed} failed)" if failed else "")}
@@ -349,7 +367,7 @@ def per_run(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
     for key in keys:
         table[key] = column(runs, f"params.{key}") if key not in ("model", "data") else column(runs, f"tags.{key}")
     table["seed"] = pd.to_numeric(column(runs, "params.seed"), errors="coerce")
-    table["status"], table["run_id"] = runs.status, runs.run_id
+    table["status"], table["run_id"], table["counted"] = runs.status, runs.run_id, runs.counted
     for tag in ("git_sha", "config_hash", "code_version", "data_hash", "best_step", "stopped_step", "converged"):
         table[tag] = column(runs, f"tags.{tag}")
     table["stopping_reason"] = runs.stopping

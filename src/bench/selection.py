@@ -102,7 +102,8 @@ def select_runs(client, uri: str, target: str) -> Selection:
 def training_runs(selection: Selection, controls: pd.DataFrame) -> Selection:
     """Leave out the parent run, bench.evaluate's runs (tag `evaluates_run`: a trained model
     evaluated again, not another seed) and bench.control's (tag `controls_run`), counting them;
-    each training run takes the `control/*` metrics of the latest FINISHED control run of it."""
+    each training run takes the `control/*` metrics of the latest FINISHED control run of it, and
+    that run's git_sha as `control_git_sha`."""
     runs = selection.runs
     evaluation, control = column(runs, "tags.evaluates_run") != "", column(runs, "tags.controls_run") != ""
     selection.evaluations = int(evaluation.sum())
@@ -113,6 +114,7 @@ def training_runs(selection: Selection, controls: pd.DataFrame) -> Selection:
         selection.controls = len(done)
         for name in (name for name in done if name.startswith("metrics.control/")):
             runs[name] = runs.run_id.map(done[name])
+        runs["control_git_sha"] = runs.run_id.map(column(done, "tags.git_sha")).fillna("")  # its code made those metrics
     selection.runs = runs
     return selection
 

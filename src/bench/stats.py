@@ -17,6 +17,7 @@ import pandas as pd
 from scipy import stats
 
 CONFIDENCE = 0.95
+EXACT_SEEDS = 16  # up to this many seeds the sign-flip p enumerates all 2^n patterns
 
 
 @dataclass(frozen=True)
@@ -79,16 +80,8 @@ def paired(a: pd.Series, b: pd.Series) -> Contrast:
         return Contrast(0, math.nan, math.nan, math.nan, math.nan, math.nan, 0)
     logs = np.log(both.a.to_numpy() / both.b.to_numpy())
     a_lower = int((both.a < both.b).sum())
-    mean = float(logs.mean())
-    if n < 2:
-        return Contrast(n, math.exp(mean), math.nan, math.nan, math.nan, math.nan, a_lower)
-    spread = float(logs.std(ddof=1))
-    if spread == 0:  # every seed the same ratio: no spread to test against (1 exactly: no difference)
-        p = 1.0 if mean == 0 else 0.0
-        return Contrast(n, math.exp(mean), math.exp(mean), math.exp(mean), p, sign_flip(logs), a_lower)
-    half = stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * spread / math.sqrt(n)
-    p = float(stats.ttest_1samp(logs, 0.0).pvalue)
-    return Contrast(n, math.exp(mean), math.exp(mean - half), math.exp(mean + half), p, sign_flip(logs), a_lower)
+    mean, low, high, p, p_exact = mean_test(logs)
+    return Contrast(n, math.exp(mean), math.exp(low), math.exp(high), p, p_exact, a_lower)
 
 
 @dataclass(frozen=True)
@@ -113,21 +106,32 @@ def paired_difference(a: pd.Series, b: pd.Series) -> Difference:
     n, gaps = len(both), (both.a - both.b).to_numpy()
     if n == 0:
         return Difference(0, math.nan, math.nan, math.nan, math.nan, math.nan, 0)
-    mean, higher = float(gaps.mean()), int((gaps > 0).sum())
-    if n < 2:
-        return Difference(n, mean, math.nan, math.nan, math.nan, math.nan, higher)
-    spread = float(gaps.std(ddof=1))
-    if spread == 0:  # every seed the same gap: nothing to test it against (0: no difference)
-        return Difference(n, mean, mean, mean, 1.0 if mean == 0 else 0.0, sign_flip(gaps), higher)
-    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * spread / math.sqrt(n))
-    return Difference(n, mean, mean - half, mean + half, float(stats.ttest_1samp(gaps, 0.0).pvalue), sign_flip(gaps), higher)
+    return Difference(n, *mean_test(gaps), int((gaps > 0).sum()))
+
+
+def mean_test(values: np.ndarray) -> tuple[float, float, float, float, float]:
+    """(mean, its 95% t interval low and high, the paired t-test's p, the exact sign-flip p) of
+    per-seed log-ratios or differences. Where every seed has the same value (to rounding: shares
+    are multiples of 1/episodes, so 0.9 - 0.8 and 0.8 - 0.7 differ in the 17th digit), the t-test
+    has no spread to test against and would print p = 0: the interval is that value and p is the
+    exact p, which is all that n seeds can show (0.25 at n = 3). NaN below two seeds."""
+    mean = float(values.mean())
+    if len(values) < 2:
+        return mean, math.nan, math.nan, math.nan, math.nan
+    exact = sign_flip(values)
+    if np.ptp(values) <= 1e-9 * max(1.0, float(np.abs(values).max())):
+        return mean, mean, mean, exact, exact
+    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values)))
+    return mean, mean - half, mean + half, float(stats.ttest_1samp(values, 0.0).pvalue), exact
 
 
 def sign_flip(logs: np.ndarray) -> float:
-    """Exact two-sided p of the paired permutation test: every one of the 2^n sign patterns of the
-    log-ratios, or of the differences (scipy's permutation_test, one sample). Its smallest possible value is 2 / 2^n:
-    0.25 at n = 3, 0.0625 at n = 5."""
-    return float(stats.permutation_test((logs,), np.mean, permutation_type="samples", n_resamples=np.inf).pvalue)
+    """Two-sided p of the paired permutation test of the log-ratios, or of the differences (scipy's
+    permutation_test, one sample: every sign pattern). Exact, all 2^n patterns, up to EXACT_SEEDS
+    seeds; past that 100,000 random patterns (seeded), as enumerating them would not fit in memory.
+    Its smallest possible exact value is 2 / 2^n: 0.25 at n = 3, 0.0625 at n = 5."""
+    resamples = np.inf if len(logs) <= EXACT_SEEDS else 100_000
+    return float(stats.permutation_test((logs,), np.mean, permutation_type="samples", n_resamples=resamples, random_state=0).pvalue)
 
 
 def holm(pvalues) -> np.ndarray:
