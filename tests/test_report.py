@@ -248,9 +248,14 @@ def test_a_param_that_follows_the_seed_is_part_of_the_seed(tmp_path):
             for seed in range(3):
                 params = {"seed": seed} | ({"data.root": f"exports/push-{seed}", "data.camera": "observation.image"} if data == "lerobot" else {"data.objects": 3})
                 tags = {"model": model, "data": data, "seed": str(seed), "seeded_params": "data.root,data.seed" if data == "lerobot" else "data.seed", **CLEAN, **PLATEAU}
-                add_run(client, experiment_id, params, tags, (0.01 if model == "afa" else 0.02) * (1.01 if data == "lerobot" else 1) * (1 + seed / 10))
+                copylast = 0.03 * (1.02 if data == "lerobot" else 1) * (1 + seed / 10)  # the codec changes the frames, and so copy-last
+                add_run(client, experiment_id, params, tags, (0.01 if model == "afa" else 0.02) * (1.01 if data == "lerobot" else 1) * (1 + seed / 10), copylast=copylast)
     folder = report.write_report(uri, "bench", tmp_path / "reports", contrasts=["lerobot / push"])
-    assert list(pd.read_csv(folder / "summary.csv").configuration) == ["afa, lerobot", "afa, push", "prednet, lerobot", "prednet, push", "copy-last (reference)"]
+    summary = pd.read_csv(folder / "summary.csv").set_index("configuration")
+    references = ["copy-last (reference), lerobot", "copy-last (reference), push"]  # one per world, not their pool
+    assert list(summary.index) == ["afa, lerobot", "afa, push", "prednet, lerobot", "prednet, push", *references]
+    assert list(summary.loc[references, "n"]) == [3, 3]
+    assert list(summary.loc[references, "test/mse_centre"]) == pytest.approx([0.03 * 1.02 * scipy_stats.gmean([1, 1.1, 1.2]), 0.03 * scipy_stats.gmean([1, 1.1, 1.2])])
     assert "`data.root` follows the seed: exports/push-0, exports/push-1, exports/push-2" in (folder / "report.md").read_text()
     table = pd.read_csv(folder / "contrasts.csv")
     headline = table[table.metric == "test/mse"]
@@ -287,7 +292,7 @@ def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
     assert sorted(per_run["control/success"]) == sorted(successes["afa"] + successes["prednet"])
     markdown = (folder / "report.md").read_text()
     assert "Control: 6 of the runs' models planned" in markdown and "| control/success " in markdown
-    assert "| 0.9 ± 0.25 " in markdown.replace("  ", " ")  # afa's row: the arithmetic mean of a share
+    assert "| 0.9 (0.652–1) " in markdown.replace("  ", " ")  # afa's row: the arithmetic mean of a share, its interval cut at 1 (0.9 ± 0.25)
     assert "`afa` / `prednet`: control/success +0.65, 95% CI" in markdown and "higher on 3 of 3 seeds" in markdown
     assert "Spearman's rank correlation" not in markdown  # two configurations: no rank to speak of
     (row,) = pd.read_csv(folder / "control_contrasts.csv").itertuples()

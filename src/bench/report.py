@@ -109,7 +109,7 @@ def write_report(
 
 def over_seeds(metric: str, values) -> Interval:
     """The metric's values over seeds as an Interval on its own scale: the log scale for errors."""
-    return interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=metric not in SIGNED)
+    return interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=metric not in SIGNED, at_most=1.0 if metric in CONTROL_METRICS else math.inf)
 
 
 def cell(metric: str, centre: Interval) -> str:
@@ -172,10 +172,11 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
 RESULTS_NOTE = (
     "Errors (MSE, MAE, rollout, cf/mse, cf/sensitivity): geometric mean over seeds with its 95% confidence interval "
     "(t interval of the mean log error, so it never goes below zero); where a value is 0 (an action-blind model's "
-    "cf/sensitivity), the arithmetic mean with its t interval, cut at 0 (printed as a range). PSNR and SSIM: mean ± 95% half-width. "
+    "cf/sensitivity), the arithmetic mean with its t interval, cut at 0 (printed as a range). Shares (control/*): the "
+    "arithmetic mean, its interval cut at 0 and 1. PSNR and SSIM: mean ± 95% half-width. "
     "n = seeds that finished (each counts its newest finished run); `at budget` counts runs that ended on their step or epoch budget still improving. "
     "Lower is better for MSE, higher for PSNR and SSIM; per-pixel means over t ≥ 1. The copy-last row is "
-    "`baseline/copylast_mse` (x̂_t = x_{t−1} on the same test batches), one value per seed; beside a subset's "
+    "`baseline/copylast_mse` (x̂_t = x_{t−1} on the same test batches), one value per seed, one row per world; beside a subset's "
     "`test/mse_<subset>`, copy-last on the same frames."
 )
 CONTRASTS_NOTE = (
@@ -346,10 +347,12 @@ def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: 
             text[metric] = cell(metric, centre)
         numeric.append(row)
         shown.append(text)
-    if not finished.empty:
-        row, text = {"configuration": "copy-last (reference)", "failed": 0}, {(keys or ["configuration"])[0]: "copy-last (reference)"}
+    worlds = sorted(set(finished.tags_data))
+    for world in worlds:  # copy-last of each world on its own: a world's frames set its error
+        name = "copy-last (reference)" + (f", {world}" if len(worlds) > 1 else "")
+        row, text = {"configuration": name, "failed": 0}, {(keys or ["configuration"])[0]: name}
         for metric in (HEADLINE, *subsets):
-            values = per_seed_baseline(finished, BASELINE + metric.removeprefix(HEADLINE))
+            values = per_seed_baseline(finished[finished.tags_data == world], BASELINE + metric.removeprefix(HEADLINE))
             centre = interval(values)
             row.update({f"{metric}_centre": centre.centre, f"{metric}_low": centre.low, f"{metric}_high": centre.high} | ({"n": centre.n} if metric == HEADLINE else {}))
             text.update({metric: cell(metric, centre)} | ({"n": str(centre.n)} if metric == HEADLINE else {}))

@@ -65,7 +65,7 @@ def plot_curves(histories: pd.DataFrame, finished: pd.DataFrame, order: list[str
 
 
 def plot_headline(finished: pd.DataFrame, order: list[str], keys: list[str], headline: str, reference: pd.Series, path: Path) -> None:
-    """Each configuration's seeds (grey) and centre with its 95% CI; copy-last dashed."""
+    """Each configuration's seeds (grey) and centre with its 95% CI; copy-last dashed (one line per world)."""
     plt = pyplot()
     order = [label for label in order if (finished.configuration == label).any()]  # failed ones have nothing to show
     figure, axis = plt.subplots(figsize=(max(4.5, 0.9 * len(order) + 2.5), 3.8))
@@ -75,8 +75,9 @@ def plot_headline(finished: pd.DataFrame, order: list[str], keys: list[str], hea
         error = None if math.isnan(centre.low) else [[centre.centre - centre.low], [centre.high - centre.centre]]
         axis.scatter([x] * len(values), values, color="0.6", s=14, zorder=2)
         axis.errorbar(x, centre.centre, yerr=error, fmt="o", color="C0", capsize=5, zorder=3)
-    if len(reference):
-        axis.axhline(interval(reference).centre, color="k", linestyle="--", label="copy-last")
+    worlds = reference.groupby(level=0) if len(reference) else []  # indexed by (data, seed): one line per world
+    for (world, values), style in zip(worlds, ("--", ":", "-.")):
+        axis.axhline(interval(values).centre, color="k", linestyle=style, label="copy-last" + (f", {world}" if len(worlds) > 1 else ""))
     ticks = [label.split("=", 1)[-1] for label in order] if len(keys) == 1 else order
     wide = max(map(len, ticks), default=0) >= 10
     axis.set_xticks(range(len(order)), ticks, rotation=30 if wide else 0, ha="right" if wide else "center")

@@ -27,7 +27,7 @@ class Interval:
     For errors whose values are all positive, the geometric mean and the t interval of the mean
     log, exponentiated: it never goes below zero. Otherwise (PSNR, SSIM, sizes and times, an error
     that is exactly 0 on some seed) the arithmetic mean and its t interval, cut at 0 where the
-    metric cannot be negative. `low` and `high` are NaN below two values."""
+    metric cannot be negative, and at 1 for a share. `low` and `high` are NaN below two values."""
 
     centre: float
     low: float
@@ -36,8 +36,9 @@ class Interval:
     geometric: bool
 
 
-def interval(values, log_scale: bool = True, nonnegative: bool = True) -> Interval:
-    """The Interval of `values` over seeds: on the log scale if `log_scale` and all are positive."""
+def interval(values, log_scale: bool = True, nonnegative: bool = True, at_most: float = math.inf) -> Interval:
+    """The Interval of `values` over seeds: on the log scale if `log_scale` and all are positive;
+    an arithmetic one is cut at `at_most` too (a share: 1)."""
     values = pd.Series(values, dtype=float).dropna()
     n = len(values)
     if n == 0:
@@ -51,7 +52,7 @@ def interval(values, log_scale: bool = True, nonnegative: bool = True) -> Interv
         return Interval(math.exp(centre), math.exp(low), math.exp(high), n, True)
     if nonnegative and not math.isnan(low):
         low = max(low, 0.0)
-    return Interval(centre, low, high, n, False)
+    return Interval(centre, low, min(high, at_most) if not math.isnan(high) else high, n, False)
 
 
 @dataclass(frozen=True)
