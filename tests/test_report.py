@@ -140,7 +140,8 @@ def test_declared_contrasts_paired_and_holm_adjusted(store):
     assert "The contrasts declared by the preset (`report.contrasts`)" in markdown
     assert f"`num_gu=1` / `num_gu=2`: test/mse ratio {one.ratio:.3g}" in markdown and "**num_gu=1 higher**" in markdown
     ten = mse.loc[("num_gu=10", "num_gu=2")]
-    assert ten.holm > 0.05 and f"Holm p = {ten.holm:.2g}, lower on {ten.a_lower} of 4 seeds: no difference shown" in markdown
+    assert ten.holm > 0.05 and f"Holm p = {ten.holm:.2g}, lower on {ten.a_lower} of 4 seeds (seed 4 unpaired): no difference shown" in markdown
+    assert ten.unpaired == 4 and math.isnan(one.unpaired)  # csv: the seeds not paired (num_gu=10's seed 4 failed), else empty
     assert "Welch" not in markdown and "seed spread" not in markdown
 
 
@@ -315,3 +316,7 @@ def test_a_contrast_pairs_the_settings_that_follow_its_key():
     factorial = ["num_gu=1, precision=32", "num_gu=1, precision=bf16", "num_gu=2, precision=32"]
     pairs, unmatched = expand(["num_gu=1 / num_gu=2"], factorial, pd.DataFrame({"configuration": factorial}))
     assert pairs == [(factorial[0], factorial[2])]  # bf16 has no num_gu=2 run: not paired with precision=32
+    asked = ["num_gu=1, precision=32", "num_gu=1, precision=bf16", "num_gu=2, precision=32", "num_gu=2, precision=bf16"]
+    diagonal = pd.DataFrame({"configuration": [asked[0], asked[3]]})  # the other two cells failed: precision only seems to follow num_gu
+    pairs, unmatched = expand(["num_gu=1 / num_gu=2"], asked, diagonal)
+    assert pairs == [] and unmatched == ["num_gu=1 / num_gu=2"]

@@ -105,20 +105,23 @@ def expand(specs: list[str] | None, order: list[str], finished: pd.DataFrame) ->
             if a == "*":
                 found += [(label, b)] if label != b and (b == COPY_LAST or b in present) and b not in parts else []
             elif a in parts:
-                other = COPY_LAST if b == COPY_LAST else counterpart(parts, a, b, present)
+                other = COPY_LAST if b == COPY_LAST else counterpart(parts, a, b, present, order)
                 found += [(label, other)] if other == COPY_LAST or other in present else []
         pairs += [pair for pair in found if pair not in pairs]
         unmatched += [] if found else [spec]
     return pairs, unmatched
 
 
-def counterpart(parts: list[str], a: str, b: str, present: list[str]) -> str | None:
+def counterpart(parts: list[str], a: str, b: str, present: list[str], asked: list[str]) -> str | None:
     """The configuration with part `b` in place of `a` and the label's other parts, but for those
     that follow a's place across the sweep (one value for each of its values): gu_ablation_matched
-    sets r_stack_sizes by num_gu, so num_gu=1's counterpart at num_gu=2 has num_gu=2's channels."""
-    rows = [label.split(", ") for label in present if len(label.split(", ")) == len(parts)]  # a label's i-th part is the i-th swept key
+    sets r_stack_sizes by num_gu, so num_gu=1's counterpart at num_gu=2 has num_gu=2's channels.
+    Whether a part follows is read from every configuration `asked` for, failed ones included: in a
+    2 x 2 sweep whose other two cells failed, precision would seem to follow num_gu."""
+    split = lambda labels: [label.split(", ") for label in labels if len(label.split(", ")) == len(parts)]  # noqa: E731 (a label's i-th part is the i-th swept key)
+    rows, everything = split(present), split(asked)
     i = parts.index(a)
-    follows = {j for j in range(len(parts)) if all(len({r[j] for r in rows if r[i] == q[i]}) == 1 for q in rows)}
+    follows = {j for j in range(len(parts)) if all(len({r[j] for r in everything if r[i] == q[i]}) == 1 for q in everything)}
     matches = [", ".join(r) for r in rows if r[i] == b and all(r[j] == parts[j] for j in range(len(parts)) if j not in follows)]
     return matches[0] if len(matches) == 1 else None
 
@@ -136,10 +139,23 @@ def contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFr
             values_b = reference(finished, a, metric) if b == COPY_LAST else per_seed(finished[finished.configuration == b], metric)
             result = paired(values_a, values_b)
             if result.n:
-                scored.append((a, b, result))
-        for (a, b, result), adjusted in zip(scored, holm([result.p for _, _, result in scored])):
-            rows.append({"A": a, "B": b, "metric": metric, **vars(result), "holm": adjusted})
-    return pd.DataFrame(rows, columns=["A", "B", "metric", *Contrast.__dataclass_fields__])
+                scored.append((a, b, result, unpaired(values_a[values_a > 0], values_b[values_b > 0], values_a, values_b)))
+        for (a, b, result, left_out), adjusted in zip(scored, holm([result.p for _, _, result, _ in scored])):
+            rows.append({"A": a, "B": b, "metric": metric, **vars(result), "holm": adjusted, "unpaired": left_out})
+    return pd.DataFrame(rows, columns=["A", "B", "metric", *Contrast.__dataclass_fields__, "unpaired"])
+
+
+def unpaired(a: pd.Series, b: pd.Series, *seen: pd.Series) -> str:
+    """The seeds that one of `seen` has but that are not in both `a` and `b` (so not in the
+    contrast: a seed that failed on one side, or an error of 0 that has no log), e.g. "4"."""
+    seeds = set().union(*(series.index for series in seen)) - (set(a.index) & set(b.index))
+    return ", ".join(str(seed) for seed in sorted(seeds))
+
+
+def seeds_text(row) -> str:
+    """ "lower on 3 of 4 seeds" and, where some were not paired, which."""
+    left_out = row.unpaired if isinstance(row.unpaired, str) else ""  # read back from a csv: NaN
+    return f" ({'seeds' if ',' in left_out else 'seed'} {left_out} unpaired)" if left_out else ""
 
 
 def success_contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFrame:
@@ -148,10 +164,11 @@ def success_contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> p
     scored = []
     for a, b in pairs:
         if b != COPY_LAST and f"metrics.{SUCCESS}" in finished:
-            result = paired_difference(per_seed(finished[finished.configuration == a], SUCCESS), per_seed(finished[finished.configuration == b], SUCCESS))
-            scored += [(a, b, result)] if result.n else []
-    rows = [{"A": a, "B": b, **vars(result), "holm": adjusted} for (a, b, result), adjusted in zip(scored, holm([r.p for _, _, r in scored]))]
-    return pd.DataFrame(rows, columns=["A", "B", *Difference.__dataclass_fields__])
+            values_a, values_b = per_seed(finished[finished.configuration == a], SUCCESS), per_seed(finished[finished.configuration == b], SUCCESS)
+            result = paired_difference(values_a, values_b)
+            scored += [(a, b, result, unpaired(values_a, values_b, values_a, values_b))] if result.n else []
+    rows = [{"A": a, "B": b, **vars(result), "holm": adjusted, "unpaired": left_out} for (a, b, result, left_out), adjusted in zip(scored, holm([r.p for _, _, r, _ in scored]))]
+    return pd.DataFrame(rows, columns=["A", "B", *Difference.__dataclass_fields__, "unpaired"])
 
 
 def success_lines(table: pd.DataFrame) -> list[str]:
@@ -164,7 +181,7 @@ def success_lines(table: pd.DataFrame) -> list[str]:
             verdict_text = f"**{row.A} {'higher' if row.difference > 0 else 'lower'}**" if row.holm < ALPHA else "no difference shown"
         interval_text = "" if math.isnan(row.low) else f", 95% CI {row.low:+.2f} to {row.high:+.2f}"
         test_text = "" if math.isnan(row.holm) else f", Holm p = {row.holm:.2g} (exact sign-flip p = {row.p_exact:.2g})"
-        lines.append(f"`{row.A}` / `{row.B}`: control/success {row.difference:+.2f}{interval_text}{test_text}, higher on {row.a_higher} of {row.n} seeds: {verdict_text}.")
+        lines.append(f"`{row.A}` / `{row.B}`: control/success {row.difference:+.2f}{interval_text}{test_text}, higher on {row.a_higher} of {row.n} seeds{seeds_text(row)}: {verdict_text}.")
     return lines
 
 
@@ -196,10 +213,10 @@ def contrast_lines(table: pd.DataFrame) -> list[str]:
         parts = []
         for row in group.itertuples():
             if math.isnan(row.holm):  # one paired seed: a ratio, nothing to test
-                parts.append(f"{row.metric} ratio {row.ratio:.3g}, lower on {row.a_lower} of {row.n}: {verdict(row)}")
+                parts.append(f"{row.metric} ratio {row.ratio:.3g}, lower on {row.a_lower} of {row.n}{seeds_text(row)}: {verdict(row)}")
                 continue
             interval_text = "" if math.isnan(row.low) else f", 95% CI {row.low:.3g}–{row.high:.3g}"
-            parts.append(f"{row.metric} ratio {row.ratio:.3g}{interval_text}, Holm p = {row.holm:.2g}, lower on {row.a_lower} of {row.n} seeds: {verdict(row)}")
+            parts.append(f"{row.metric} ratio {row.ratio:.3g}{interval_text}, Holm p = {row.holm:.2g}, lower on {row.a_lower} of {row.n} seeds{seeds_text(row)}: {verdict(row)}")
         lines.append(f"`{a}` / `{b}`: " + "; ".join(parts) + ".")
     return lines
 
@@ -212,5 +229,5 @@ def contrast_table(table: pd.DataFrame) -> pd.DataFrame:
         "contrast": table.A + " / " + table.B, "metric": table.metric, "n": table.n, "ratio": table.ratio.map(number),
         "95% CI": [("—" if math.isnan(low) else f"{low:.3g}–{high:.3g}") for low, high in zip(table.low, table.high)],
         "p (t, log ratio)": table.p.map(number), "p (exact sign-flip)": table.p_exact.map(number), "Holm p": table.holm.map(number),
-        "A lower": [f"{k} of {n}" for k, n in zip(table.a_lower, table.n)], "verdict": [verdict(row) for row in table.itertuples()],
+        "A lower": [f"{row.a_lower} of {row.n}{seeds_text(row)}" for row in table.itertuples()], "verdict": [verdict(row) for row in table.itertuples()],
     })  # fmt: skip
