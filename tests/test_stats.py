@@ -116,7 +116,7 @@ def test_rank_correlation_of_error_and_success_across_configurations():
 def test_a_cut_interval_is_printed_as_its_range():
     """An error that is exactly 0 on one seed falls back to the arithmetic interval, cut at 0; printed
     as centre ± half its range it read 0.0067 ± 0.018 for these three, whose low end is below zero."""
-    from bench.report import cell
+    from bench.report_tables import cell
 
     cut = stats.interval([0.0, 0.0001, 0.02])
     text = cell("test/mse", cut)
