@@ -181,6 +181,22 @@ def test_a_seed_run_twice_counts_once(store):
     assert "Left out: 1 older finished runs of a configuration's seed" in (folder / "report.md").read_text()
 
 
+def test_a_validation_logged_again_on_resume_counts_once(tmp_path):
+    """A run killed between logging an epoch and writing last.ckpt validates that epoch again
+    when it resumes (the push study's concat, seed 0, epoch 18): the same step twice in val/loss.
+    Judged from its history, each copy counted as a validation without improvement: two resumes
+    made this still-improving run a plateau at patience 2."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.create_experiment("resumed")
+    tags = {"model": "afa", "data": "minimal", "seed": "0", "evaluated_checkpoint": "best.ckpt (step 50, val/loss 0.1)", **CLEAN}
+    run_id = add_run(client, experiment_id, {"seed": 0, "train.patience": 2, "train.min_delta": 0.01}, tags, 0.01, val_loss=[0.5, 0.4, 0.3, 0.2, 0.1])
+    now = int(time.time() * 1000)
+    client.log_batch(run_id, metrics=[Metric("val/loss", 0.1, now + 1000 * i, 50) for i in (1, 2)])  # two resumes, the same last epoch again
+    folder = report.write_report(uri, "resumed", tmp_path / "reports")
+    assert list(pd.read_csv(folder / "results.csv").stopping_reason) == ["budget (judged)"]
+
+
 def test_report_by_preset_or_experiment_and_unknown_target(store, capsys):
     uri, _, _, tmp_path = store
     by_preset = pd.read_csv(report.write_report(uri, "gu_ablation", tmp_path / "reports") / "summary.csv")

@@ -310,10 +310,13 @@ def failures(failed: pd.DataFrame, settings: pd.DataFrame, keys: list[str]):
 
 def curves(client, finished: pd.DataFrame) -> pd.DataFrame:
     """Every curve of the finished runs (per-step errors, closed loops, validation), one row a
-    point: run_id, key, step, value."""
+    point: run_id, key, step, value. A step logged twice keeps its later value: a run killed
+    between logging an epoch and writing last.ckpt trains and validates that epoch again when it
+    resumes, and its val/loss counted twice would look like a validation without improvement."""
     keys = (*report_plots.CURVES, report_plots.BASELINE_CURVE, *MODE_CURVES.values(), *report_plots.LEARNING)
-    rows = [(run_id, key, point.step, point.value) for run_id in finished.run_id for key in keys for point in client.get_metric_history(run_id, key)]
-    return pd.DataFrame(rows, columns=["run_id", "key", "step", "value"])
+    rows = [(run_id, key, point.step, point.timestamp, point.value) for run_id in finished.run_id for key in keys for point in client.get_metric_history(run_id, key)]
+    points = pd.DataFrame(rows, columns=["run_id", "key", "step", "timestamp", "value"]).sort_values("timestamp", kind="stable")
+    return points.drop_duplicates(["run_id", "key", "step"], keep="last").drop(columns="timestamp").reset_index(drop=True)
 
 
 if __name__ == "__main__":
