@@ -139,16 +139,17 @@ def contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFr
             values_b = reference(finished, a, metric) if b == COPY_LAST else per_seed(finished[finished.configuration == b], metric)
             result = paired(values_a, values_b)
             if result.n:
-                scored.append((a, b, result, unpaired(values_a[values_a > 0], values_b[values_b > 0], values_a, values_b)))
+                scored.append((a, b, result, unpaired(values_a, values_b, positive=True)))
         for (a, b, result, left_out), adjusted in zip(scored, holm([result.p for _, _, result, _ in scored])):
             rows.append({"A": a, "B": b, "metric": metric, **vars(result), "holm": adjusted, "unpaired": left_out})
     return pd.DataFrame(rows, columns=["A", "B", "metric", *Contrast.__dataclass_fields__, "unpaired"])
 
 
-def unpaired(a: pd.Series, b: pd.Series, *seen: pd.Series) -> str:
-    """The seeds that one of `seen` has but that are not in both `a` and `b` (so not in the
-    contrast: a seed that failed on one side, or an error of 0 that has no log), e.g. "4"."""
-    seeds = set().union(*(series.index for series in seen)) - (set(a.index) & set(b.index))
+def unpaired(a: pd.Series, b: pd.Series, positive: bool = False) -> str:
+    """The seeds that `a` or `b` has but that the contrast could not pair, e.g. "4": a seed that
+    failed on one side, or, for a log ratio (`positive`), an error of 0, which has no log."""
+    usable = (lambda values: values[values > 0]) if positive else (lambda values: values)  # noqa: E731
+    seeds = (set(a.index) | set(b.index)) - (set(usable(a).index) & set(usable(b).index))
     return ", ".join(str(seed) for seed in sorted(seeds))
 
 
@@ -166,7 +167,7 @@ def success_contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> p
         if b != COPY_LAST and f"metrics.{SUCCESS}" in finished:
             values_a, values_b = per_seed(finished[finished.configuration == a], SUCCESS), per_seed(finished[finished.configuration == b], SUCCESS)
             result = paired_difference(values_a, values_b)
-            scored += [(a, b, result, unpaired(values_a, values_b, values_a, values_b))] if result.n else []
+            scored += [(a, b, result, unpaired(values_a, values_b))] if result.n else []
     rows = [{"A": a, "B": b, **vars(result), "holm": adjusted, "unpaired": left_out} for (a, b, result, left_out), adjusted in zip(scored, holm([r.p for _, _, r, _ in scored]))]
     return pd.DataFrame(rows, columns=["A", "B", *Difference.__dataclass_fields__, "unpaired"])
 
