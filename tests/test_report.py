@@ -280,6 +280,23 @@ def test_a_param_that_follows_the_seed_is_part_of_the_seed(tmp_path):
     assert headline.ratio.tolist() == pytest.approx([1.01, 1.01])
 
 
+def test_a_metric_one_side_lacks_is_named_not_dropped(tmp_path):
+    """Recorded data has no counterfactuals: 'lerobot / push' has test/mse on both sides
+    but cf/mse on one, so its cf/mse cannot be scored, and the report says so rather than leaving
+    the metric out of the contrast in silence."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.create_experiment("bench")
+    for data in ("push", "lerobot"):
+        for seed in range(3):
+            run_id = add_run(client, experiment_id, {"seed": seed}, {"model": "afa", "data": data, "seed": str(seed), **CLEAN, **PLATEAU}, 0.01 * (1 + seed / 10))
+            if data == "push":
+                client.log_metric(run_id, "cf/mse", 0.02)
+    folder = report.write_report(uri, "bench", tmp_path / "reports", contrasts=["lerobot / push"])
+    assert set(pd.read_csv(folder / "contrasts.csv").metric) == {"test/mse", "rollout/mse_closed"}
+    assert "`lerobot` / `push`: not scored on cf/mse, which no seed has on both sides." in (folder / "report.md").read_text()
+
+
 def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
     """bench.control's runs are not seeds: each training run carries its latest FINISHED control
     run's control/* metrics (a FAILED one and an older one are not read), and the results table

@@ -32,7 +32,7 @@ from bench import report_plots
 from bench.render import to_html, to_markdown
 from bench.report_tables import MODE_CURVES, closed_loop_table, counted, per_run, per_seed_baseline, results
 from bench.selection import Selection, column, labels, natural, seeded_keys, select_runs, settings_of, swept_keys
-from bench.verdicts import HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines, trained
+from bench.verdicts import HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines, trained, unscored
 
 
 
@@ -124,7 +124,7 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
     if not finished.empty:
         family = "declared by the preset (`report.contrasts`)" if selection.contrasts else "every configuration against copy-last, then every pair (no contrasts declared)"
         blocks += [("h2", "Contrasts, paired by seed"), ("p", f"The contrasts {family}. " + CONTRASTS_NOTE)]
-        blocks += [("list", contrast_lines(scored) or ["No contrast had a seed in common."])]
+        blocks += [("list", (contrast_lines(scored) or ["No contrast had a seed in common."]) + unscored(finished, pairs, scored))]
         blocks += [("list", [f"`{spec}` matched no configuration" for spec in unmatched])] if unmatched else []
         blocks += [("table", contrast_table(scored))] if len(scored) else []
         ranked = rank_line(summary)

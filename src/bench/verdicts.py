@@ -145,6 +145,16 @@ def contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFr
     return pd.DataFrame(rows, columns=["A", "B", "metric", *Contrast.__dataclass_fields__, "unpaired"])
 
 
+def unscored(finished: pd.DataFrame, pairs: list[tuple[str, str]], table: pd.DataFrame) -> list[str]:
+    """One line per contrast that some headline metric could not score: no seed has it on both sides
+    (a world without counterfactuals, such as recorded data, has no cf/mse; a side whose runs failed)."""
+    lines = []
+    for a, b in pairs:
+        missing = [metric for metric in CONTRAST_METRICS if f"metrics.{metric}" in finished and not ((table.A == a) & (table.B == b) & (table.metric == metric)).any()]
+        lines += [f"`{a}` / `{b}`: not scored on {', '.join(missing)}, which no seed has on both sides."] if missing else []
+    return lines
+
+
 def unpaired(a: pd.Series, b: pd.Series, positive: bool = False) -> str:
     """The seeds that `a` or `b` has but that the contrast could not pair, e.g. "4": a seed that
     failed on one side, or, for a log ratio (`positive`), an error of 0, which has no log."""
