@@ -294,7 +294,7 @@ def test_a_metric_one_side_lacks_is_named_not_dropped(tmp_path):
                 client.log_metric(run_id, "cf/mse", 0.02)
     folder = report.write_report(uri, "bench", tmp_path / "reports", contrasts=["lerobot / push"])
     assert set(pd.read_csv(folder / "contrasts.csv").metric) == {"test/mse", "rollout/mse_closed"}
-    assert "`lerobot` / `push`: not scored on cf/mse, which no seed has on both sides." in (folder / "report.md").read_text()
+    assert "Not scored on cf/mse, which no seed has on both sides: `lerobot` / `push`." in (folder / "report.md").read_text()
 
 
 def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):

@@ -146,13 +146,15 @@ def contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFr
 
 
 def unscored(finished: pd.DataFrame, pairs: list[tuple[str, str]], table: pd.DataFrame) -> list[str]:
-    """One line per contrast that some headline metric could not score: no seed has it on both sides
-    (a world without counterfactuals, such as recorded data, has no cf/mse; a side whose runs failed)."""
-    lines = []
+    """A line per set of headline metrics that some contrasts could not score, naming them: no seed
+    has the metric on both sides (a world without counterfactuals, such as recorded data, has no
+    cf/mse; a side whose runs failed)."""
+    missing: dict[tuple[str, ...], list[str]] = {}
     for a, b in pairs:
-        missing = [metric for metric in CONTRAST_METRICS if f"metrics.{metric}" in finished and not ((table.A == a) & (table.B == b) & (table.metric == metric)).any()]
-        lines += [f"`{a}` / `{b}`: not scored on {', '.join(missing)}, which no seed has on both sides."] if missing else []
-    return lines
+        metrics = tuple(m for m in CONTRAST_METRICS if f"metrics.{m}" in finished and not ((table.A == a) & (table.B == b) & (table.metric == m)).any())
+        if metrics:
+            missing.setdefault(metrics, []).append(f"`{a}` / `{b}`")
+    return [f"Not scored on {', '.join(metrics)}, which no seed has on both sides: {', '.join(names)}." for metrics, names in missing.items()]
 
 
 def unpaired(a: pd.Series, b: pd.Series, positive: bool = False) -> str:
