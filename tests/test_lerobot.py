@@ -166,6 +166,7 @@ BAD = [
     ({"data.camera": "observation.images.side"}, "data.camera='observation.images.side' is not a camera of this dataset: use one of observation.images.top, observation.images.wrist"),
     ({"data.camera": "observation.images.top", "data.action_key": "observation.label"}, "data.action_key='observation.label' is a string of shape [1], not a vector: name a float feature"),
     ({"data.camera": "observation.images.top", "data.action_key": "effort"}, "data.action_key='effort' is not a feature of this dataset: use one of action"),
+    ({"data.camera": "observation.images.top", "data.action_key": "timestamp"}, "data.action_key='timestamp' is the dataset's own bookkeeping, not an action: use one of action"),
     ({"data.camera": "observation.images.top", "data.seq_len": 3, "data.batch_size": 64}, "data.batch_size=64 is more than the 5 training windows of 3 episodes: lower data.batch_size or data.stride"),
     ({"data.camera": "observation.images.top", "data.seq_len": 8}, "data.seq_len=8 is longer than 2 of the 5 episodes (a window of frames 1 apart covers 8 recorded frames; the shortest episode has 6): lower data.seq_len or data.frame_stride"),
 ]
