@@ -84,11 +84,11 @@ class LeRobotDataModule(SequenceDataModule):
         if camera not in cameras:
             raise SettingError(f"camera={camera!r} is not a camera of this dataset: use one of {', '.join(cameras) or '(none: it has no videos)'}")
         feature = features.get(action_key)
-        vectors_here = ", ".join(k for k, f in features.items() if f.get("dtype") in ("float32", "float64") and k not in DEFAULT_FEATURES)
+        float_features = ", ".join(k for k, f in features.items() if f.get("dtype") in ("float32", "float64") and k not in DEFAULT_FEATURES)
         if feature is None:
-            raise SettingError(f"action_key={action_key!r} is not a feature of this dataset: use one of {vectors_here}")
+            raise SettingError(f"action_key={action_key!r} is not a feature of this dataset: use one of {float_features}")
         if action_key in DEFAULT_FEATURES:  # the format's own bookkeeping (the clock, the indices), which every dataset has
-            raise SettingError(f"action_key={action_key!r} is the dataset's own bookkeeping, not an action: use one of {vectors_here}")
+            raise SettingError(f"action_key={action_key!r} is the dataset's own bookkeeping, not an action: use one of {float_features}")
         if feature.get("dtype") not in ("float32", "float64") or len(feature.get("shape", [])) != 1:
             raise SettingError(f"action_key={action_key!r} is a {feature.get('dtype')} of shape {feature.get('shape')}, not a vector: name a float feature of shape [n]")
         if action_norm not in ("mean_std", "none"):

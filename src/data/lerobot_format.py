@@ -93,7 +93,7 @@ def open_recording(root: str | os.PathLike) -> Recording:
 def read_frames_table(recording: Recording, columns: list[str]) -> pd.DataFrame:
     """The data parquet's `columns` (with episode_index, frame_index, timestamp and index), one row
     per frame, in `index` order."""
-    keys = ["index", "episode_index", "frame_index", "timestamp", *columns]
+    keys = list(dict.fromkeys(["index", "episode_index", "frame_index", "timestamp", *columns]))  # a column asked for twice would be read twice
     files = sorted((recording.root / "data").glob("*/*.parquet"))
     table = pa.concat_tables([pq.read_table(path, columns=keys) for path in files])
     return table.to_pandas().sort_values("index").reset_index(drop=True)
