@@ -25,7 +25,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from bench.app import config_dir
+from bench.config.paths import config_dir
 
 # A training short enough for tests: a few batches of the real default config.
 QUICK = [
@@ -79,7 +79,7 @@ def make_cfg():
 # loky workers hang when started from such a child; submitit, Ray) runs in a new interpreter, as
 # do the tests that kill a run or start sweeps side by side, so the real start stays covered too.
 FORKSERVER = multiprocessing.get_context("forkserver")
-FORKSERVER.set_forkserver_preload(["conftest", "bench.app", "bench.evaluate"])
+FORKSERVER.set_forkserver_preload(["conftest", "bench.run.app", "bench.evaluate"])
 
 
 def main_in_child(module: str, args: list[str], cwd: str, env: dict[str, str], stdout: str, stderr: str) -> None:

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench.tracking import ui_url
+from bench.tracking.uris import ui_url
 from conftest import QUICK, free_port, run_cli, unavailable
 
 SHOTS = os.environ.get("BENCH_SCREENSHOTS")  # a folder: each UI test also saves its page there as PNG

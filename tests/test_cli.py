@@ -15,7 +15,7 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from bench.app import prepare
+from bench.run.app import prepare
 from bench.errors import ConfigError
 from conftest import QUICK, run_cli
 

@@ -198,7 +198,7 @@ def test_slurm_job_killed_at_its_time_limit_then_a_sweep_resumes_it_into_the_ser
 def test_slurm_job_of_two_tasks_trains_one_run_across_them(server, slurm, tmp_path):
     """hydra.launcher.tasks_per_node=2: srun starts the job's two tasks, each runs the harness,
     and Lightning's SLURM environment joins them into one DDP run (gloo on CPU). Task 1 waits for
-    task 0's plan (bench.ranks) and opens no run: the server holds one job run, trained by 2."""
+    task 0's plan (bench.run.ranks) and opens no run: the server holds one job run, trained by 2."""
     url, _ = server
     env = {**slurm, "MLFLOW_TRACKING_URI": url, **CREDENTIALS}
     args = ["-m", "tracking=server", "tracking.experiment=slurm_ddp", "model=afa", "seed=0", "hydra/launcher=slurm", "hydra.launcher.cpus_per_task=1"]

@@ -1,5 +1,5 @@
 """Results are reused only when they are the same results: every training run is tagged with the
-content hash of the code that decides them (bench.provenance.code_version), and a rerun skips to or
+content hash of the code that decides them (bench.tracking.provenance.code_version), and a rerun skips to or
 resumes only a run of the same code (reuse=same_code, the default).
 
 The runs here start from a copy of this checkout (src/, conf/, pyproject.toml, constraints.txt) in a
@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import provenance
+from bench.tracking import provenance
 from conftest import QUICK
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,7 +67,7 @@ def test_code_version_is_a_hash_of_the_files_bytes(tmp_path):
     install's egg-info do not, and it needs no git."""
     checkout = copy_checkout(tmp_path / "checkout")
     files = provenance.checkout_code_files(checkout)
-    assert {"pyproject.toml", "constraints.txt", "conf/config.yaml", "src/bench/app.py", "src/models/prednet.py", "src/data/assets/linetracer.urdf"} <= set(files)
+    assert {"pyproject.toml", "constraints.txt", "conf/config.yaml", "src/bench/run/app.py", "src/models/prednet.py", "src/data/assets/linetracer.urdf"} <= set(files)
     before = provenance.hash_code(files)
     assert len(before) == 12 and before == provenance.hash_code(provenance.checkout_code_files(checkout))
     for junk in ("src/models/__pycache__/prednet.cpython-311.pyc", "src/models/.prednet.py.swp", "src/bench.egg-info/PKG-INFO", "conf/model/afa.yaml~"):
@@ -81,7 +81,7 @@ def test_code_version_is_a_hash_of_the_files_bytes(tmp_path):
     (checkout / "conf" / "model" / "afa.yaml").write_text((checkout / "conf" / "model" / "afa.yaml").read_text() + "# a comment\n")
     assert provenance.hash_code(provenance.checkout_code_files(checkout)) not in (before, after)
     # the running code's version is its checkout's: the same function over this repository's files
-    assert provenance.code_files().keys() >= {"src/bench/tracking.py", "conf/config.yaml", "pyproject.toml"}
+    assert provenance.code_files().keys() >= {"src/bench/tracking/store.py", "conf/config.yaml", "pyproject.toml"}
 
 
 def test_an_installed_wheel_hashes_its_installed_files(tmp_path):
@@ -99,7 +99,7 @@ def test_an_installed_wheel_hashes_its_installed_files(tmp_path):
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), *map(str, wheels.glob("*.whl"))], check=True, timeout=300)
     probe = (
-        "import bench.provenance as t, bench.app as a; files = t.code_files(); "
+        "import bench.tracking.provenance as t, bench.config.paths as a; files = t.code_files(); "
         "print(t.code_version(), a.config_dir().startswith(%r), sorted(files) == sorted(t.installed_code_files()), "
         "('bench/conf/config.yaml' in files) == (t.Path(a.config_dir()) / 'config.yaml').is_file(), 'models/prednet.py' in files, "
         "'data/assets/linetracer.urdf' in files, any('dist-info' in name or name.endswith('.pyc') for name in files))"

@@ -14,9 +14,9 @@ import torch
 from conftest import JOB_QUICK, QUICK, run_cli
 from mlflow import MlflowClient
 
-from bench.components import build
-from bench.control import act, control, first_of_each, outcome, plan_config, play, references
-from bench.planner import CEM, frame_cost
+from bench.config.components import build
+from bench.control.loop import act, control, first_of_each, outcome, plan_config, play, references
+from bench.control.planner import CEM, frame_cost
 from data.minimal import MinimalSimulator
 from models.copylast import CopyLast
 
@@ -77,7 +77,7 @@ def test_random_and_oracle_are_played_once_per_world_and_plan(minimal, make_cfg,
     def played(*args):
         raise AssertionError("played again")
 
-    monkeypatch.setattr("bench.control.act", played)
+    monkeypatch.setattr("bench.control.loop.act", played)
     again, same = references(world, plan, played, cem, minimal.action_space)  # read back: no episode is even built
     assert same == entry and all(torch.equal(first[p][key], again[p][key]) for p in first for key in first[p])
     for other_world, other_plan in [(world, plan_config([f"plan.cache_dir={tmp_path}", "plan.episodes=6", "plan.samples=8", "plan.elites=4"])),
@@ -113,7 +113,7 @@ def test_a_logged_model_plans_as_a_run_of_its_own(workdir, monkeypatch):
         assert len(built) - len(closed) == 1, f"{len(built) - len(closed)} episodes open"
         return real_act(episode, *args)
 
-    monkeypatch.setattr("bench.control.act", one_open)
+    monkeypatch.setattr("bench.control.loop.act", one_open)
     control(run.info.run_id, ["plan.episodes=3", "plan.samples=16", "plan.elites=4", f"plan.cache_dir={workdir / 'cache'}"], f"sqlite:///{workdir / 'mlflow.db'}")
     assert len(built) == len(closed) == 6 and set(map(id, built)) == set(map(id, closed))
 
@@ -140,7 +140,7 @@ def test_a_simulated_episode_starts_where_its_policy_left_it_and_is_put_back(mak
 def test_a_sweep_plans_with_each_jobs_model_once(workdir):
     """hydra.callbacks.control (the control_comparison preset's) plans after each job; a rerun of
     the sweep skips the trained runs and adds no control run; the sweep's report shows control/success."""
-    command = ["-m", "model=afa", "seed=0,1", *JOB_QUICK, "+hydra.callbacks.control._target_=bench.control.ControlEachJob",
+    command = ["-m", "model=afa", "seed=0,1", *JOB_QUICK, "+hydra.callbacks.control._target_=bench.control.loop.ControlEachJob",
                "+hydra.callbacks.control.overrides=['plan.episodes=2','plan.samples=8','plan.elites=2']"]  # fmt: skip
     first = run_cli(command, workdir)
     assert first.returncode == 0, first.stderr[-3000:]

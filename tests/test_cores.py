@@ -1,4 +1,4 @@
-"""Runs that share a machine share its cores (bench.cores): the slot count and the share."""
+"""Runs that share a machine share its cores (bench.run.cores): the slot count and the share."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import torch
 from conftest import QUICK
 from mlflow import MlflowClient
 
-from bench import cores
-from bench.cores import SharedCores, live_runs
+from bench.run import cores
+from bench.run.cores import SharedCores, live_runs
 
 
 def test_runs_beside_each_other_split_torchs_threads_and_take_them_back(tmp_path, monkeypatch):
@@ -44,7 +44,7 @@ def test_runs_beside_each_other_split_torchs_threads_and_take_them_back(tmp_path
 
 def test_the_slot_of_a_killed_run_is_not_counted(tmp_path):
     """kill -9 skips the release: the kernel drops the flock, and the next count removes the file."""
-    code = f"from bench.cores import SharedCores; import time; s = SharedCores(None, __import__('pathlib').Path({str(tmp_path)!r})).__enter__(); print('held', flush=True); time.sleep(60)"
+    code = f"from bench.run.cores import SharedCores; import time; s = SharedCores(None, __import__('pathlib').Path({str(tmp_path)!r})).__enter__(); print('held', flush=True); time.sleep(60)"
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert child.stdout.readline().strip() == "held"
     assert live_runs(tmp_path) == 1

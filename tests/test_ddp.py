@@ -1,4 +1,4 @@
-"""One run trained by several processes (bench.ranks): Lightning's DDP on CPU with gloo."""
+"""One run trained by several processes (bench.run.ranks): Lightning's DDP on CPU with gloo."""
 
 from __future__ import annotations
 
@@ -70,7 +70,7 @@ def test_ddp_trains_one_run_that_rank_zero_logs_resumes_and_scores_once(workdir,
 def test_ddp_in_a_multirun_trains_each_job_once(workdir):
     """Lightning's launcher reruns sys.argv, which in a multirun is the whole sweep, and leaves
     LOCAL_RANK in the environment, after which the next job's fit would start no rank 1 and wait
-    for it forever (bench.ranks.launching)."""
+    for it forever (bench.run.ranks.launching)."""
     command = [sys.executable, "-m", "bench", "-m", "model=afa", "seed=0,1", *JOB_QUICK, *DDP]
     result = subprocess.run(command, cwd=workdir, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]

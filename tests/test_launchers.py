@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 
-from bench.app import config_dir
+from bench.config.paths import config_dir
 
 
 def hydra_cfg(overrides):

@@ -12,11 +12,12 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from bench.app import prepare
+from bench.run.app import prepare
 from bench.errors import ConfigError
 from bench.export import main as export_main
 from conftest import run_cli
-from data import SettingError, lerobot_format
+from data import SettingError
+from data.lerobot import format as lerobot_format
 from data.lerobot import LeRobotDataModule
 from data.minimal import MinimalDataModule
 from data.push import PushDataModule
@@ -129,7 +130,7 @@ def test_the_decoded_frames_are_cached_and_a_changed_dataset_misses(tmp_path, mo
     def no_decoding(*args):
         raise AssertionError("decoded again")
 
-    monkeypatch.setattr("data.lerobot.decode_camera", no_decoding)
+    monkeypatch.setattr("data.lerobot.world.decode_camera", no_decoding)
     LeRobotDataModule(str(root), **settings).setup()  # from the cache
     stats = json.loads((root / "meta" / "stats.json").read_text())
     (root / "meta" / "stats.json").write_text(json.dumps(stats | {"note": "edited"}))

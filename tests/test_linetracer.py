@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from conftest import assert_same
-from data import cache, episodes, linetracer, linetracer_scene
+from data import cache, episodes
+from data.linetracer import policy as linetracer_policy, scene as linetracer_scene
 from data.datamodule import SPLITS
 from data.linetracer import LineTracerDataModule
 
@@ -78,7 +79,7 @@ def test_counterfactual_frames_follow_another_action(generated, tmp_path, monkey
     assert (change > 0).all() and change.mean() > 0.005
     # The same probe given the factual a_{T-2} in place of the counterfactual one replays x_{T-1}
     # bit for bit, and the probes leave the factual episodes as they were.
-    monkeypatch.setattr(linetracer, "counterfactual", lambda action, shift, rng: action)
+    monkeypatch.setattr(linetracer_policy, "counterfactual", lambda action, shift, rng: action)
     factual = tiny(tmp_path)
     factual.setup()
     replay = factual.splits["test"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bench.metrics import Evaluation
+from bench.run.metrics import Evaluation
 from data.minimal import MinimalDataModule
 from models.copylast import CopyLast
 

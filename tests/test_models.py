@@ -10,7 +10,7 @@ from models.concat_prednet import ConcatPredNet
 from models.convlstm import ConvLSTMPredictor
 from models.copylast import CopyLast
 from models.prednet import PredNet
-from bench.task import PredictionTask, objective
+from bench.run.task import PredictionTask, objective
 
 B, T, C, H, W, A = 3, 6, 1, 8, 12, 2
 

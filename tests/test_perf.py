@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from bench.app import prepare
+from bench.run.app import prepare
 from bench.perf.cli import main, parse
 from bench.perf.render import TARGETS
 from bench.perf.workloads import SIZES, Peak, build, size_config

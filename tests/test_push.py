@@ -11,7 +11,8 @@ import torch
 from mlflow.tracking import MlflowClient
 from PIL import Image
 
-from data import cache, episodes, push, push_scene
+from data import cache, episodes
+from data.push import policy as push_policy, scene as push_scene
 from data.datamodule import split_seed
 from data.push import PushDataModule
 from conftest import assert_same, run_cli
@@ -169,7 +170,7 @@ def test_counterfactual_is_the_action_turned_and_its_frame_differs(generated):
 
 
 def test_the_factual_probe_reproduces_the_next_frame_bit_for_bit(generated, tmp_path, monkeypatch):
-    monkeypatch.setattr(push, "counterfactual", lambda action, angle, rng: action)
+    monkeypatch.setattr(push_policy, "counterfactual", lambda action, angle, rng: action)
     factual = tiny(tmp_path)
     factual.setup()
     for split in factual.splits:
@@ -279,7 +280,7 @@ def test_no_object_leaves_the_tray():
     for index in range(40):
         scene_rng, policy_rng, _ = (np.random.default_rng(s) for s in np.random.SeedSequence([split_seed(0, "train"), index]).spawn(3))
         things, positions, yaws, tip = push_scene.place(settings.objects, scene_rng)
-        policy = push.Pusher(things, settings.noise_std, settings.noise_corr, settings.switch_prob, policy_rng)
+        policy = push_policy.Pusher(things, settings.noise_std, settings.noise_corr, settings.switch_prob, policy_rng)
         with push_scene.Simulator(8, 8, 1) as sim:
             sim.reset(things, positions, yaws, tip)
             for _ in range(settings.length):

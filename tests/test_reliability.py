@@ -14,9 +14,10 @@ import torch
 from lightning.pytorch.callbacks import Timer
 from mlflow.tracking import MlflowClient
 
-from bench import tracking
-from bench.app import fit, prepare, task_of
-from bench.cores import SharedCores
+from bench.run.app import prepare, task_of
+from bench.run.cores import SharedCores
+from bench.run.fitting import fit
+from bench.tracking import store as tracking
 from conftest import QUICK, run_cli
 
 # Three short epochs, so that a kill can land after a checkpoint and before the end.
@@ -99,7 +100,7 @@ def test_non_finite_loss_fails_the_run(workdir):
 
 def test_two_sweeps_at_once_into_one_new_database(workdir):
     """Both sweeps start on a database that does not exist yet (MLflow's table creation races
-    there without bench.tracking.sqlite_init_lock), their jobs write in parallel (SQLite busy
+    there without bench.tracking.store.sqlite_init_lock), their jobs write in parallel (SQLite busy
     timeout plus retry_locked), and each configuration is trained once: the job of the other
     sweep waits for it (app.config_lock) and is skipped with the usual line."""
     quick = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]

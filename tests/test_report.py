@@ -13,7 +13,8 @@ from mlflow.entities import Metric, Param
 from mlflow.tracking import MlflowClient
 from scipy import stats as scipy_stats
 
-from bench import report, selection, stats
+from bench.report import build as report, stats
+from bench.tracking import selection
 
 CLEAN = {"git_sha": "abc123"}  # one commit, no uncommitted changes
 PLATEAU = {"stopping_reason": "plateau", "converged": "true", "evaluated_checkpoint": "best.ckpt (step 8, val/loss 0.1)"}
@@ -341,7 +342,7 @@ def test_a_contrast_pairs_the_settings_that_follow_its_key():
     """gu_ablation_matched sets r_stack_sizes by num_gu, so 'num_gu=1 / num_gu=2' pairs each
     unit count with the other's channels (it matched nothing when every other part had to stay);
     a setting that varies on its own (precision) must still match, and a missing cell stays unmatched."""
-    from bench.verdicts import expand
+    from bench.report.verdicts import expand
 
     matched = ["num_gu=1, r_stack_sizes=[24, 24]", "num_gu=2, r_stack_sizes=[16, 16]", "num_gu=4, r_stack_sizes=[10, 10]"]
     pairs, unmatched = expand(["num_gu=1 / num_gu=2", "num_gu=4 / num_gu=2"], matched, pd.DataFrame({"configuration": matched}))

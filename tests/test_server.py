@@ -18,9 +18,10 @@ from pathlib import Path
 import pytest
 import sqlalchemy
 
-from bench.app import config_dir, prepare
+from bench.config.paths import config_dir
+from bench.run.app import prepare
 from bench.errors import ConfigError
-from bench.tracking import check_uri
+from bench.tracking.uris import check_uri
 from conftest import JOB_QUICK, PG_PASSWORD, SECRET, free_port, rest, run_cli, sweep_on_server
 
 @pytest.fixture(scope="module")

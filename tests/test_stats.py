@@ -10,8 +10,8 @@ import pytest
 import torch
 from scipy import stats as scipy_stats
 
-from bench import stats
-from bench.callbacks import PlateauStopping
+from bench.report import stats
+from bench.run.callbacks import PlateauStopping
 
 
 def test_contrast_is_paired_by_seed():
@@ -81,7 +81,7 @@ def test_holm_steps_down():
 
 
 def test_plateau_rule_matches_the_callback():
-    """bench.stats.plateau_at replays the rule PlateauStopping applies during training: a
+    """bench.report.stats.plateau_at replays the rule PlateauStopping applies during training: a
     relative min_delta, counted against the best so far."""
     losses = [1.0, 0.5, 0.498, 0.4, 0.399, 0.398, 0.397, 0.3]  # 0.4 is 20% below 0.5: a new best
     assert stats.plateau_at(losses, patience=3, min_delta=0.01) == 6
@@ -106,7 +106,7 @@ def test_a_share_is_contrasted_by_its_paired_difference():
 
 def test_rank_correlation_of_error_and_success_across_configurations():
     """Spearman across configurations' centres; fewer than 3 with both metrics: nothing said."""
-    from bench.verdicts import rank_line
+    from bench.report.verdicts import rank_line
 
     summary = pd.DataFrame({"test/mse_centre": [0.001, 0.002, 0.004, 0.02], "control/success_centre": [0.9, 0.5, 0.3, float("nan")]})
     assert "Across the 3 controlled configurations" in rank_line(summary) and "rho = -1.00" in rank_line(summary)
@@ -116,7 +116,7 @@ def test_rank_correlation_of_error_and_success_across_configurations():
 def test_a_cut_interval_is_printed_as_its_range():
     """An error that is exactly 0 on one seed falls back to the arithmetic interval, cut at 0; printed
     as centre ± half its range it read 0.0067 ± 0.018 for these three, whose low end is below zero."""
-    from bench.report_tables import cell
+    from bench.report.tables import cell
 
     cut = stats.interval([0.0, 0.0001, 0.02])
     text = cell("test/mse", cut)

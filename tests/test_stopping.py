@@ -7,7 +7,7 @@ import re
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench.app import prepare
+from bench.run.app import prepare
 from bench.errors import ConfigError
 from conftest import QUICK, run_cli
 

@@ -9,8 +9,10 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from bench import selection, sweep
-from bench.app import config_dir
+from bench import sweep
+from bench.config.paths import config_dir
+from bench.config.presets import normalise_preset
+from bench.tracking import selection
 from conftest import QUICK, run_cli
 
 # QUICK with one training batch and one test batch per job: these tests are about the sweep.
@@ -107,7 +109,7 @@ def test_presets_compose(make_cfg, name):
 
 def test_paper_presets_differ_from_the_default_run(make_cfg):
     """A paper preset is not the default AFA run under another name (it once had its config_hash)."""
-    from bench.tracking import config_hash
+    from bench.config.identity import config_hash
     from omegaconf import open_dict
 
     def hashed(overrides):
@@ -123,11 +125,11 @@ def test_paper_presets_differ_from_the_default_run(make_cfg):
 def test_preset_forms_and_unknown_preset(capsys):
     """Both spellings reach Hydra as `experiment=NAME` (the CLI form runs in the parallel test)."""
     presets = Path(config_dir()) / "experiment"
-    assert sweep.normalise_preset("+experiment=gu_ablation", presets) == "experiment=gu_ablation"
-    assert sweep.normalise_preset("experiment=gu_ablation", presets) == "experiment=gu_ablation"
-    assert sweep.normalise_preset("model.num_gu=1,2", presets) == "model.num_gu=1,2"
+    assert normalise_preset("+experiment=gu_ablation", presets) == "experiment=gu_ablation"
+    assert normalise_preset("experiment=gu_ablation", presets) == "experiment=gu_ablation"
+    assert normalise_preset("model.num_gu=1,2", presets) == "model.num_gu=1,2"
     with pytest.raises(SystemExit) as exit_:
-        sweep.normalise_preset("+experiment=nope", presets)
+        normalise_preset("+experiment=nope", presets)
     assert exit_.value.code == 2
     assert capsys.readouterr().err.strip().startswith("error: experiment=nope: no such preset")
 
@@ -165,7 +167,7 @@ def test_the_sweeps_jobs_are_known_at_its_start(overrides, count):
     from hydra.types import RunMode
     from omegaconf import OmegaConf
 
-    from bench.tracking import config_hash
+    from bench.config.identity import config_hash
 
     with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
         config = GlobalHydra.instance().config_loader().load_configuration(config_name="config", overrides=overrides, run_mode=RunMode.MULTIRUN)

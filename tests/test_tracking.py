@@ -6,7 +6,8 @@ import pytest
 from omegaconf import OmegaConf, open_dict
 
 from bench.errors import ConfigError
-from bench.tracking import check_uri, config_hash, redact, seeded_params, ui_command
+from bench.config.identity import config_hash, redact, seeded_params
+from bench.tracking.uris import check_uri, ui_command
 
 
 def test_credentials_never_reach_the_params():

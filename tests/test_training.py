@@ -12,9 +12,9 @@ import pytest
 import torch
 from hydra.utils import instantiate
 
-from bench.app import prepare
-from bench.metrics import Evaluation
-from bench.task import PredictionTask
+from bench.run.app import prepare
+from bench.run.metrics import Evaluation
+from bench.run.task import PredictionTask
 
 BLANK = 1 / 96
 STEPS = 60  # Adam steps of batch 32 at the default lr; every model is below 0.75/96 by then

@@ -10,5 +10,5 @@ defaults:
 hydra:
   callbacks:
     control:
-      _target_: bench.control.ControlEachJob
+      _target_: bench.control.loop.ControlEachJob
       overrides: []   # plan.KEY=VALUE, e.g. hydra.callbacks.control.overrides="['plan.episodes=100']"

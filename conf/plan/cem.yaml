@@ -1,5 +1,5 @@
 # Control with the model in the loop (python -m bench.control RUN_ID plan.K=V): the cross-entropy
-# method over action sequences, receding horizon (src/bench/planner.py). Sized for 2 CPU cores.
+# method over action sequences, receding horizon (src/bench/control/planner.py). Sized for 2 CPU cores.
 episodes: 50      # held-out episodes of the run's world (its `split` part), the same for the model, random and oracle
 split: test       # val: choose the plan's settings on the validation part; test: the final numbers, read once
 context: 2        # true frames the model sees before it plans (x_0 .. x_{c-1})

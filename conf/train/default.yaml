@@ -5,7 +5,7 @@
 # then the closed-loop objective in every epoch. null trains one step ahead only.
 extrap_start: null
 extrap_from_epoch: 0   # epochs of one-step training before the closed-loop epochs
-# Early stopping on val/loss (Lightning's EarlyStopping, bench.callbacks.PlateauStopping): training
+# Early stopping on val/loss (Lightning's EarlyStopping, bench.run.callbacks.PlateauStopping): training
 # stops after `patience` validations in a row none of which is `min_delta` (relative: 0.01 = 1%)
 # below the best so far. The trainer's step or epoch budget stays the ceiling. Every run is tagged
 # with how it ended (stopping_reason plateau, budget or max_time; converged true for a plateau).

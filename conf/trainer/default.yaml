@@ -1,5 +1,5 @@
 # Passed to lightning.Trainer. Every Trainer argument is a key, at Lightning's own default
-# (`lightning`, registered from Trainer's signature by bench/trainer_args.py), so any of them is
+# (`lightning`, registered from Trainer's signature by src/bench/config/trainer_args.py), so any of them is
 # overridden as trainer.NAME=value (trainer.max_steps=100, trainer.precision=bf16-mixed). The
 # harness's own values follow. Keys left at Lightning's default do not enter config_hash.
 defaults:

@@ -23,15 +23,17 @@ import mlflow.pytorch
 from mlflow.exceptions import MlflowException
 from omegaconf import OmegaConf
 
-from bench import lineage, quiet
-from bench.app import log_artifacts, print_results, test, tester
-from bench.components import check_settings
-from bench.components import build, set_up
+from bench import quiet
+from bench.config.components import build, check_settings, set_up
+from bench.config.identity import redact
 from bench.errors import ConfigError
-from bench.metrics import Evaluation
-from bench.provenance import source_tags
-from bench.task import PredictionTask
-from bench.tracking import RetryingClient, check_uri, log_config, log_results, redact, where_to_view
+from bench.run.fitting import log_artifacts, print_results, test, tester
+from bench.run.metrics import Evaluation
+from bench.run.task import PredictionTask
+from bench.tracking import lineage
+from bench.tracking.provenance import source_tags
+from bench.tracking.store import RetryingClient, log_config, log_results
+from bench.tracking.uris import check_uri, where_to_view
 
 OVERRIDABLE = ("data.", "eval.")
 

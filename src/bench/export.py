@@ -1,5 +1,5 @@
 """`python -m bench.export data=NAME [data.K=V ...] --out DIR`: a generated world's episodes as a
-LeRobotDataset v3.0 (data/lerobot_format.py), which `data=lerobot data.root=DIR` reads back.
+LeRobotDataset v3.0 (data/lerobot/format.py), which `data=lerobot data.root=DIR` reads back.
 
     python -m bench.export data=push data.seed=0 --out exports/push-0
     python -m bench model=afa data=lerobot data.root=exports/push-0 data.action_norm=none
@@ -25,12 +25,12 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from bench import quiet
-from bench.app import config_dir
-from bench.components import build, set_up
+from bench.config.components import build, set_up
+from bench.config.paths import config_dir
 from bench.errors import ConfigError
 from data import SettingError
 from data.datamodule import SPLITS
-from data.lerobot_format import write
+from data.lerobot.format import write
 
 CAMERA = "observation.image"
 

@@ -5,7 +5,8 @@ process: before any job it creates the MLflow database, the experiment and the p
 jobs on a new SQLite file otherwise race in its schema migration); after the last job it writes the
 report (bench.report), closes the parent run, and exits non-zero if a job failed. The jobs run in
 that process (basic launcher) or in joblib's worker processes (`hydra/launcher=joblib`); they learn
-their sweep from environment variables the callback sets, which the workers inherit.
+their sweep from environment variables the callback sets, which the workers inherit, and join it
+(bench.run.job).
 
 Threads: joblib's workers get OMP_NUM_THREADS = cores // n_jobs from joblib itself, and torch
 follows it, so parallel jobs do not oversubscribe the CPU (1 thread each with n_jobs=2 on 2 cores).
@@ -16,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import functools
 import json
 import logging
 import os
@@ -29,122 +29,21 @@ from pathlib import Path
 from hydra._internal.config_loader_impl import ConfigLoaderImpl
 from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.global_hydra import GlobalHydra
-from hydra.core.hydra_config import HydraConfig
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.experimental.callback import Callback
-from hydra.types import RunMode
-from mlflow.entities import RunTag
 import pandas as pd
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from bench import report, selection
+from bench.config.identity import config_hash, redact
 from bench.errors import ConfigError
-from bench.provenance import code_changed, code_version, source_tags
-from bench.trainer_args import lightning_defaults
-from bench.tracking import (
-    RetryingClient, check_uri, config_hash, ensure_experiment, latest_run, redact, ui_url, where_to_view,
-)  # fmt: skip
+from bench.report.build import write_report
+from bench.run.job import PARENT_RUN_ID, SWEEP_ID
+from bench.tracking import selection
+from bench.tracking.provenance import code_changed, code_version, source_tags
+from bench.tracking.store import RetryingClient, ensure_experiment, latest_run
+from bench.tracking.uris import check_uri, ui_url, where_to_view
 
 log = logging.getLogger("bench")
-
-SWEEP_ID = "BENCH_SWEEP_ID"
-PARENT_RUN_ID = "BENCH_SWEEP_PARENT_RUN_ID"
-
-
-def in_multirun() -> bool:
-    return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
-
-
-def job_tags() -> dict[str, str]:
-    """Tags that put a job's run into its sweep: none outside a sweep."""
-    if not (in_multirun() and os.environ.get(SWEEP_ID)):
-        return {}
-    hydra = HydraConfig.get()
-    return {
-        "sweep_id": os.environ[SWEEP_ID],
-        "mlflow.parentRunId": os.environ[PARENT_RUN_ID],
-        "sweep_job": str(hydra.job.num),
-        "overrides": redact(shlex.join(hydra.overrides.task)),  # `python -m bench` + these reruns the job alone
-        "job_dir": hydra.runtime.output_dir,  # its log, with the traceback if it failed
-    }
-
-
-def one_line(error: BaseException) -> str:
-    """A ConfigError's own message (it names the key and the fix), else the type and first line."""
-    if isinstance(error, ConfigError):
-        return str(error)
-    first = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {first[0] if first else ''}"[:500]
-
-
-def join(client, run, error: BaseException | None = None) -> None:
-    """Tag `run` as this job's (a run resumed from a sweep that left it unfinished moves here)
-    and, if the job failed, with its one-line `error`. A run the job reused (`reuse`) keeps its
-    sweep."""
-    if reused_here(run):
-        return
-    tags = job_tags() | ({"error": one_line(error)} if error is not None else {})
-    client.log_batch(run.info.run_id, tags=[RunTag(key, value) for key, value in tags.items()])
-
-
-def reuse(client, run) -> None:
-    """Count FINISHED `run`, which this job skipped as done, in this sweep too: it stays in the
-    sweep that trained it, and this sweep's id joins its REUSED_IN_TAG (both reports count it)."""
-    if job_tags():
-        sweeps = [*run.data.tags.get(selection.REUSED_IN_TAG, "").split(","), os.environ[SWEEP_ID]]
-        client.set_tag(run.info.run_id, selection.REUSED_IN_TAG, ",".join(filter(None, sweeps)))
-
-
-def reused_here(run) -> bool:
-    """Whether this job's sweep reused `run` (see `reuse`)."""
-    sweep_id = os.environ.get(SWEEP_ID)
-    return bool(sweep_id) and sweep_id in run.data.tags.get(selection.REUSED_IN_TAG, "").split(",")
-
-
-def log_failure(error: Exception) -> None:
-    """A job's error in its log (Hydra's job log file and the console); the sweep goes on."""
-    if isinstance(error, ConfigError):
-        log.error("job failed: %s", error)
-    else:
-        log.error("job failed", exc_info=error)
-
-
-def accept_presets(conf_dir: str):
-    """Decorate the `@hydra.main` entry so that `+experiment=NAME` and `experiment=NAME` both work
-    and an unknown NAME ends with one line naming the key (and old `+trainer.NAME=` forms work).
-
-    conf/config.yaml has `experiment: null` in its defaults, so Hydra takes only `experiment=NAME`
-    (`+experiment=NAME` would add a second entry); the '+' is dropped from sys.argv before Hydra
-    parses it, which is the only place a Hydra app can rewrite its command line.
-    """
-    presets = Path(conf_dir) / "experiment"
-
-    def decorate(entry):
-        @functools.wraps(entry)
-        def checked(*args, **kwargs):
-            sys.argv[1:] = [normalise_preset(arg, presets) for arg in sys.argv[1:]]
-            return entry(*args, **kwargs)
-
-        return checked
-
-    return decorate
-
-
-def normalise_preset(arg: str, presets: Path) -> str:
-    """`+experiment=NAME` as `experiment=NAME`, after checking that every NAME (a,b sweeps) exists;
-    `+trainer.NAME=value` (needed before every Trainer argument was a key) as `trainer.NAME=value`."""
-    key, _, value = arg.lstrip("+").partition("=")
-    if arg.startswith("+trainer.") and key.removeprefix("trainer.") in lightning_defaults():
-        return arg[1:]
-    if key != "experiment" or not value:
-        return arg
-    for name in value.split(","):
-        if not (presets / f"{name}.yaml").is_file():
-            known = ", ".join(sorted(path.stem for path in presets.glob("*.yaml")))
-            print(f"error: experiment={name}: no such preset in conf/experiment/; choose one of: {known}", file=sys.stderr, flush=True)
-            raise SystemExit(2)
-    return f"experiment={value}"
-
 
 BASIC_SWEEPER = f"{BasicSweeper.__module__}.{BasicSweeper.__name__}"
 
@@ -300,7 +199,7 @@ class SweepCallback(Callback):
     def write_report(self, uri: str) -> Path | None:
         """The sweep's report folder, or None (logged) if it could not be written."""
         try:
-            folder = report.write_report(uri, self.sweep_id, self.reports_dir)
+            folder = write_report(uri, self.sweep_id, self.reports_dir)
         except Exception:
             log.exception("sweep %s: the report could not be written; retry with `python -m bench.report %s`", self.sweep_id, self.sweep_id)
             return None

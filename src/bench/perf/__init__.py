@@ -17,7 +17,7 @@ Prints a table and writes `reports/perf/perf.json` and `reports/perf/perf.md`. S
    evaluation, training), and a 4-job joblib sweep with n_jobs=1 and n_jobs=2.
 
 Every model is composed from conf/ (`model=NAME data=minimal` and the size's overrides) and
-trained with the harness's objective (bench.task.objective) and optimizer (conf/optim/). Every
+trained with the harness's objective (bench.run.task.objective) and optimizer (conf/optim/). Every
 timing is the median of `repeats` individually timed steps after `warmup` steps (the first
 warm-up step is the one whose FLOPs are counted), with fixed seeds. The machine may be shared:
 the 1-minute load average is recorded at the start and end of every row, and the CPU time of

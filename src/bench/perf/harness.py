@@ -75,15 +75,16 @@ def child_harness(args, overrides: list[str]) -> dict:
     from lightning.pytorch.loops.evaluation_loop import _EvaluationLoop
     from mlflow.tracking import MlflowClient
 
-    import bench.app
-    import bench.provenance
-    import bench.tracking
+    import bench.run.app
+    import bench.run.fitting
+    import bench.tracking.provenance
+    import bench.tracking.store
     import data.datamodule
-    from bench.task import PredictionTask
+    from bench.run.task import PredictionTask
 
     imports = time.perf_counter() - started
     db_start = time.perf_counter()
-    bench.tracking.ensure_experiment("sqlite:///mlflow.db", "bench")  # a first run would also migrate a new database
+    bench.tracking.store.ensure_experiment("sqlite:///mlflow.db", "bench")  # a first run would also migrate a new database
     db_create = time.perf_counter() - db_start
 
     ledger = Ledger()
@@ -100,16 +101,16 @@ def child_harness(args, overrides: list[str]) -> dict:
     ledger.wrap(lightning.Trainer, "save_checkpoint", "checkpoint")
     ledger.wrap(_EvaluationLoop, "run", lambda ledger: "test" if "test" in ledger.stack else "validation")
     ledger.wrap(PredictionTask, "training_step", "train")
-    ledger.wrap(bench.app, "flops_per_frame", "test")
-    ledger.wrap(bench.app, "log_artifacts", "artifacts")
-    ledger.wrap(bench.provenance, "git_state", "git")
-    ledger.wrap(bench.provenance, "code_version", "git")
+    ledger.wrap(bench.run.fitting, "flops_per_frame", "test")
+    ledger.wrap(bench.run.fitting, "log_artifacts", "artifacts")
+    ledger.wrap(bench.tracking.provenance, "git_state", "git")
+    ledger.wrap(bench.tracking.provenance, "code_version", "git")
 
     sys.argv = ["bench", *overrides]
     main_start = time.perf_counter()
     ledger.mark = main_start
     try:
-        bench.app.main()
+        bench.run.app.main()
     except SystemExit as exit:
         if exit.code not in (None, 0):
             raise
@@ -180,7 +181,7 @@ def section_sweep(args, report: dict) -> None:
         log(f"  sweep: python -m bench {' '.join(overrides)}")
         with tempfile.TemporaryDirectory(prefix="bench-perf-sweep-") as workdir:
             # One database per sweep, created before the jobs start (parallel jobs race in its migration).
-            setup = "from bench.tracking import ensure_experiment; ensure_experiment('sqlite:///mlflow.db', 'bench')"
+            setup = "from bench.tracking.store import ensure_experiment; ensure_experiment('sqlite:///mlflow.db', 'bench')"
             subprocess.run([sys.executable, "-c", setup], cwd=workdir, check=True, capture_output=True, timeout=300)
             load_start, start = load(), time.perf_counter()
             completed = subprocess.run([sys.executable, "-m", "bench", *overrides], cwd=workdir, capture_output=True, text=True, timeout=1800)
@@ -216,7 +217,7 @@ def runs_wall(count: int, together: bool, overrides: list[str]) -> tuple[float, 
 
 def section_concurrency(args, report: dict) -> None:
     """1, 2 and 4 default runs (64 steps) started together against the same runs in sequence: the
-    share of the sequence's throughput they keep (bench.cores splits torch's threads among them).
+    share of the sequence's throughput they keep (bench.run.cores splits torch's threads among them).
     --concurrency-fixed adds each count started together with threads=<torch's default> per run,
     as before runs shared the cores: every run spins a thread on every core."""
     rows = report.setdefault("concurrency", [])

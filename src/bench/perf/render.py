@@ -216,7 +216,7 @@ def harness_tables(report: dict) -> list[str]:
                   "| runs | threads | in sequence s | together s | throughput kept | finished | load |", "| ---: | --- | ---: | ---: | ---: | ---: | --- |"]  # fmt: skip
         for r in report["concurrency"]:
             lines.append(f"| {r['runs']} | {r['threads']} | {r['sequence_s']:.1f} | {r['together_s']:.1f} | {r['throughput']:.0%} | {r['finished']}/{r['expected']} | {load_range(r)} |")
-        lines += ["", "`shared`: each run takes torch's default threads divided by the bench runs on the machine (bench.cores).", ""]
+        lines += ["", "`shared`: each run takes torch's default threads divided by the bench runs on the machine (bench.run.cores).", ""]
     return lines
 
 

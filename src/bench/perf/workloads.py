@@ -18,8 +18,8 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
-from bench.app import config_dir
-from bench.task import objective
+from bench.config.paths import config_dir
+from bench.run.task import objective
 
 MODELS = ("prednet", "afa", "concat", "convlstm", "convlstm_concat")  # copy-last has nothing to train
 DEFAULT_MODELS = ("prednet", "afa", "concat", "convlstm")  # convlstm_concat costs what convlstm does

@@ -1,5 +1,5 @@
 <?xml version="1.0"?>
-<!-- A small differential-drive line tracer for data/linetracer_scene.py.
+<!-- A small differential-drive line tracer for data/linetracer/scene.py.
      base_link's origin is the middle of the wheel axle, at wheel-centre height (0.03 m), x forward,
      y left. Two driven wheels (radius 0.03 m, 0.10 m apart) on continuous joints about y, a
      frictionless ball caster at the rear, and a massless-looking `camera` frame 0.10 m ahead of

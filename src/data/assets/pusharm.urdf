@@ -1,5 +1,5 @@
 <?xml version="1.0"?>
-<!-- A two-link arm over a table for data/push_scene.py, seen from above. The base stands beside the
+<!-- A two-link arm over a table for data/push/scene.py, seen from above. The base stands beside the
      table (its origin on the floor); both joints turn about z, so the arm moves in a horizontal
      plane, and a vertical pusher at the end of the forearm reaches down to 1 cm above the table:
      the end effector (`tip`) moves in the table plane at that fixed height. The links run above the

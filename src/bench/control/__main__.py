@@ -1,0 +1,3 @@
+from bench.control.loop import main
+
+main()

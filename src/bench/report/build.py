@@ -1,0 +1,155 @@
+"""`python -m bench.report SWEEP_OR_EXPERIMENT`: the ablation report of a sweep, from MLflow alone.
+
+A report is a folder `reports/NAME/`: `report.md` (reads on GitHub), `report.html` (one
+self-contained file, images inline), `results.csv` (one row per run), `summary.csv` (one row per
+configuration), `contrasts.csv` (the paired contrasts) and PNG plots. For a sweep it is also
+logged as artifacts (`report/`) of the sweep's parent run. A sweep writes its report when it ends
+(bench.sweep); this module rebuilds one on demand (`python -m bench.report`, report/__main__.py).
+
+NAME is a sweep id (printed when the sweep starts), a preset name (its latest sweep) or an MLflow
+experiment name (all runs in it). Everything comes from MLflow: the runs' params, tags and last
+metric values, and `get_metric_history` for the curves; never from a training's memory.
+
+The verdicts are contrasts paired by seed (report/verdicts.py, report/stats.py): those the preset declares under
+`report.contrasts` (recorded on the sweep's parent run), else every configuration against
+copy-last and every pair of configurations.
+
+Module-level imports stay light (no torch, no mlflow) so that importing this is cheap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from bench.report import plots as report_plots
+from bench.report.render import to_html, to_markdown
+from bench.report.sections import (
+    CLOSED_LOOP_NOTE, CONTRASTS_NOTE, CURVES_NOTE, DEVIATIONS_NOTE, HEADLINE_NOTE, LEARNING_NOTE, RESULTS_NOTE, SUCCESS_NOTE,
+    code_state, deviations, failures, fixed, following_seed, overview, portable, swept_values,
+)  # fmt: skip
+from bench.report.tables import MODE_CURVES, closed_loop_table, counted, per_run, per_seed_baseline, results
+from bench.report.verdicts import (
+    HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines, unscored,
+)  # fmt: skip
+from bench.tracking.selection import Selection, column, labels, select_runs, settings_of, swept_keys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.report", description="Write the ablation report of a sweep from MLflow.")
+    parser.add_argument("target", help="sweep id, preset name (its latest sweep) or MLflow experiment name (all its runs)")
+    parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"), help="default: %(default)s")
+    parser.add_argument("--out", default="reports", help="folder that gets the report's folder (default: %(default)s)")
+    parser.add_argument("--require-clean", action="store_true", help="refuse unless every run comes from one commit with no uncommitted code or config (how the committed reports are made)")
+    parser.add_argument("--require-converged", action="store_true", help="refuse if a trained run ended on its budget (or time limit) still improving")
+    parser.add_argument("--contrast", action="append", metavar="'A / B'", help="a contrast to score instead of the declared ones (repeatable; e.g. 'afa / prednet', '* / copy-last')")
+    args = parser.parse_args(argv)
+    database = args.tracking_uri.removeprefix("sqlite:///")
+    if args.tracking_uri.startswith("sqlite:///") and not Path(database).is_file():  # MLflow would create an empty one
+        print(f"error: --tracking-uri={args.tracking_uri}: no MLflow database at {Path(database).resolve()}", file=sys.stderr)
+        return 2
+    try:
+        folder = write_report(args.tracking_uri, args.target, args.out, args.require_clean, args.require_converged, args.contrast)
+    except LookupError as error:
+        print(f"error: {error.args[0]}", file=sys.stderr)
+        return 2
+    print(f"report: {folder / 'report.md'} (also report.html, results.csv, summary.csv, contrasts.csv)")
+    return 0
+
+
+def write_report(
+    uri: str, target: str, reports_dir: str | Path = "reports", require_clean: bool = False, require_converged: bool = False, contrasts: list[str] | None = None
+) -> Path:
+    """Write the report of `target` to reports_dir/target/ (and to its parent run); returns the folder.
+    With `require_clean`, raise LookupError unless all runs come from one clean commit; with
+    `require_converged`, unless every trained run stopped on a plateau."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    selection = select_runs(client, uri, target)
+    selection.contrasts = contrasts or selection.contrasts
+    clean, code = code_state(selection.runs)
+    if require_clean and not clean:
+        raise LookupError(f"{target}: not a reference report: {code}; rerun the runs from one clean commit (git stash or commit first), or leave out --require-clean")
+    histories = curves(client, selection.runs[selection.runs.status == "FINISHED"])
+    selection.runs["stopping"] = stopping(selection.runs, histories)
+    unconverged = not_converged(selection.runs)
+    if require_converged and len(unconverged):
+        raise LookupError(
+            f"{target}: not a reference report: {len(unconverged)} trained runs ended still improving ({', '.join(unconverged)}); "
+            "raise their budget (trainer.max_epochs) so that early stopping ends them, or leave out --require-converged"
+        )
+    from bench.config.identity import redact  # lazily: it imports lightning
+
+    flags = (" --require-clean" if require_clean else "") + (" --require-converged" if require_converged else "")
+    flags += "".join(f" --contrast '{spec}'" for spec in contrasts or [])
+    selection.rebuilt_by = f"python -m bench.report {target} --tracking-uri {portable(redact(uri))}" + flags
+    folder = Path(reports_dir) / re.sub(r"[^\w.-]", "_", target)
+    folder.mkdir(parents=True, exist_ok=True)
+    blocks, tables = build(selection, histories, folder)
+    for name, table in tables.items():
+        table.to_csv(folder / f"{name}.csv", index=False)
+    (folder / "report.md").write_text(to_markdown(blocks))
+    (folder / "report.html").write_text(to_html(blocks, folder, title=f"Report: {selection.name}"))
+    if selection.parent_id:
+        client.log_artifacts(selection.parent_id, str(folder), artifact_path="report")
+    return folder
+
+
+def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[list, dict[str, pd.DataFrame]]:
+    """The report's blocks (see to_markdown) and its tables by file name; writes the plots into `folder`."""
+    runs = selection.runs
+    if runs.empty:
+        raise LookupError(f"{selection.name!r} has no runs")
+    settings = settings_of(runs)
+    keys = swept_keys(settings)
+    label, order = labels(settings, keys)
+    runs = runs.assign(configuration=label, tags_model=column(runs, "tags.model"), tags_data=column(runs, "tags.data"))
+    runs["counted"] = counted(runs)
+    finished = runs[runs.counted]
+    failed = runs[runs.status != "FINISHED"]
+    summary, shown = results(runs, settings, keys, order)
+    pairs, unmatched = expand(selection.contrasts, order, finished)
+    scored, successes = contrasts(finished, pairs), success_contrasts(finished, pairs)
+
+    blocks: list = [("h1", f"Report: {selection.name}"), ("list", overview(selection, runs, finished, failed))]
+    swept = [f"`{key}`: {', '.join(map(str, values))}" for key, values in swept_values(settings, runs, keys)] + following_seed(runs)
+    blocks += [("h2", "What was swept"), ("list", swept)]
+    blocks += [("h2", "What was fixed"), *fixed(settings, keys)]
+    blocks += [("h2", "Results"), ("p", RESULTS_NOTE), ("table", shown)]
+    if not finished.empty:
+        family = "declared by the preset (`report.contrasts`)" if selection.contrasts else "every configuration against copy-last, then every pair (no contrasts declared)"
+        blocks += [("h2", "Contrasts, paired by seed"), ("p", f"The contrasts {family}. " + CONTRASTS_NOTE)]
+        blocks += [("list", (contrast_lines(scored) or ["No contrast had a seed in common."]) + unscored(finished, pairs, scored))]
+        blocks += [("list", [f"`{spec}` matched no configuration" for spec in unmatched])] if unmatched else []
+        blocks += [("table", contrast_table(scored))] if len(scored) else []
+        ranked = rank_line(summary)
+        if len(successes) or ranked:
+            blocks += [("h2", "Control: goals reached (bench.control)"), ("p", SUCCESS_NOTE), ("list", [*([ranked] if ranked else []), *success_lines(successes)])]
+        report_plots.plot_curves(histories, finished, order, folder / "curves.png")
+        report_plots.plot_headline(finished, order, keys, HEADLINE, per_seed_baseline(finished), folder / "headline.png")
+        if report_plots.plot_learning(histories, finished, order, folder / "learning.png"):
+            blocks += [("h2", "Learning curves"), ("image", "learning.png", "validation loss and MSE against the training step"), ("p", LEARNING_NOTE)]
+        blocks += [("h2", "Per-step error"), ("image", "curves.png", "per-step error curves"), ("p", CURVES_NOTE)]
+        blocks += [("h2", f"{HEADLINE} against {' and '.join(keys) or 'configuration'}"), ("image", "headline.png", HEADLINE), ("p", HEADLINE_NOTE)]
+        blocks += [("h2", "Closed loop, step by step (rollout mse_h)"), ("p", CLOSED_LOOP_NOTE), ("table", closed_loop_table(histories, finished, order))]
+    blocks += [("h2", "Deviations from the papers"), ("p", DEVIATIONS_NOTE), deviations(runs)]
+    blocks += [("h2", "Failed runs"), failures(failed, settings, keys)]
+    return blocks, {"results": per_run(runs, keys), "summary": summary, "contrasts": scored, **({"control_contrasts": successes} if len(successes) else {})}
+
+
+def curves(client, finished: pd.DataFrame) -> pd.DataFrame:
+    """Every curve of the finished runs (per-step errors, closed loops, validation), one row a
+    point: run_id, key, step, value. A step logged twice keeps its later value: a run killed
+    between logging an epoch and writing last.ckpt trains and validates that epoch again when it
+    resumes, and its val/loss counted twice would look like a validation without improvement."""
+    keys = (*report_plots.CURVES, report_plots.BASELINE_CURVE, *MODE_CURVES.values(), *report_plots.LEARNING)
+    rows = [(run_id, key, point.step, point.timestamp, point.value) for run_id in finished.run_id for key in keys for point in client.get_metric_history(run_id, key)]
+    points = pd.DataFrame(rows, columns=["run_id", "key", "step", "timestamp", "value"]).sort_values("timestamp", kind="stable")
+    return points.drop_duplicates(["run_id", "key", "step"], keep="last").drop(columns="timestamp").reset_index(drop=True)
+

@@ -1,0 +1,132 @@
+"""The report's tables (bench.report): one row per configuration (summary.csv and the Results
+table, copy-last once per world), one row per run (results.csv), the closed loops step by step,
+and the text of a cell: a centre and its 95% interval on the metric's own scale."""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+
+from bench.report import plots as report_plots
+from bench.report.stats import Interval, interval
+from bench.report.verdicts import BASELINE, HEADLINE
+from bench.tracking.selection import column, natural
+
+TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
+SIGNED = ("test/psnr", "test/ssim")  # not errors, and may be negative: arithmetic means
+CONTROL_METRICS = ["control/success", "control/random_success", "control/oracle_success"]  # where runs were controlled (bench.control)
+NOT_ERRORS = (*SIGNED, "params", "train_time_s", *CONTROL_METRICS)  # arithmetic means: the log scale is for errors
+# The PredNet family is scored in each closed loop (bench.run.metrics.Evaluation); other models have one, rollout/mse_h.
+MODE_CURVES = {"lotter": "rollout_lotter/mse_h", "zero_error": "rollout_zero_error/mse_h"}
+
+
+def over_seeds(metric: str, values) -> Interval:
+    """The metric's values over seeds as an Interval on its own scale: the log scale for errors."""
+    return interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=metric not in SIGNED, at_most=1.0 if metric in CONTROL_METRICS else math.inf)
+
+
+def cell(metric: str, centre: Interval) -> str:
+    """A configuration's value: the centre and its 95% CI as a range where the interval is not
+    symmetric (errors: geometric, or cut at 0), mean ± half-width otherwise (PSNR, SSIM)."""
+    if math.isnan(centre.centre):
+        return "—"
+    if metric == "params":
+        return f"{centre.centre:,.0f}"
+    if math.isnan(centre.low):
+        return f"{centre.centre:.4g}"
+    if centre.geometric or not math.isclose(centre.centre - centre.low, centre.high - centre.centre):
+        # On the log scale, or cut at 0: not centre ± a half-width, whose low end would read below zero
+        return f"{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g})"
+    return f"{centre.centre:.4g} ± {(centre.high - centre.low) / 2:.2g}"
+
+
+def subsets_of(runs: pd.DataFrame) -> list[str]:
+    """A world's step subsets (test/mse_wrap, test/mse_contact, ...), logged beside test/mse."""
+    return sorted(name.removeprefix("metrics.") for name in runs.columns if name.startswith("metrics.test/mse_") and name != "metrics.test/mse_t")
+
+
+def counted(runs: pd.DataFrame) -> pd.Series:
+    """Whether a run is one of the report's numbers: the newest FINISHED run of each configuration
+    and seed. An older one (a configuration rerun with force=true, or by newer code in an
+    experiment-level report) would count its seed twice in the table, as if it were another seed."""
+    finished = runs[runs.status == "FINISHED"].sort_values("start_time")
+    newest = finished.drop_duplicates(["configuration", "params.seed"], keep="last").index
+    return pd.Series(runs.index.isin(newest), index=runs.index)
+
+
+def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The per-configuration table twice: numeric (summary.csv) and as text for the report; copy-last last."""
+    finished = runs[runs.counted]
+    subsets = subsets_of(runs)
+    controlled = [metric for metric in CONTROL_METRICS if f"metrics.{metric}" in runs]
+    metrics = [TABLE_METRICS[0], *subsets, *TABLE_METRICS[1:-2], *controlled, *TABLE_METRICS[-2:]]
+    numeric, shown = [], []
+    for label in order:
+        mine = runs.configuration == label
+        done = finished[finished.configuration == label]
+        setting = {key: settings.loc[mine, key].iloc[0] for key in keys}
+        failed = int((mine & (runs.status != "FINISHED")).sum())
+        budget = int((done.stopping != "").sum() - done.stopping.str.startswith("plateau").sum())
+        row = {"configuration": label, **setting, "n": len(done), "failed": failed, "at_budget": budget}
+        text = {**(setting or {"configuration": label}), "n": f"{len(done)}" + (f" ({budget} at budget)" if budget else "") + (f" (+{failed} failed)" if failed else "")}
+        for metric in metrics:
+            values = done.get(f"metrics.{metric}", pd.Series(dtype=float))
+            centre = over_seeds(metric, values)
+            row.update({f"{metric}_centre": centre.centre, f"{metric}_low": centre.low, f"{metric}_high": centre.high})
+            text[metric] = cell(metric, centre)
+        numeric.append(row)
+        shown.append(text)
+    worlds = sorted(set(finished.tags_data))
+    for world in worlds:  # copy-last of each world on its own: a world's frames set its error
+        name = "copy-last (reference)" + (f", {world}" if len(worlds) > 1 else "")
+        row, text = {"configuration": name, "failed": 0}, {(keys or ["configuration"])[0]: name}
+        for metric in (HEADLINE, *subsets):
+            values = per_seed_baseline(finished[finished.tags_data == world], BASELINE + metric.removeprefix(HEADLINE))
+            centre = interval(values)
+            row.update({f"{metric}_centre": centre.centre, f"{metric}_low": centre.low, f"{metric}_high": centre.high} | ({"n": centre.n} if metric == HEADLINE else {}))
+            text.update({metric: cell(metric, centre)} | ({"n": str(centre.n)} if metric == HEADLINE else {}))
+        numeric.append(row)
+        shown.append(text)
+    return pd.DataFrame(numeric), pd.DataFrame(shown).fillna("—")
+
+
+def per_run(runs: pd.DataFrame, keys: list[str]) -> pd.DataFrame:
+    """results.csv: one row per run, to re-analyse a report without the database: its
+    configuration, swept settings, seed, identity, how training ended, and every scalar."""
+    curves = {*report_plots.CURVES, report_plots.BASELINE_CURVE, *MODE_CURVES.values()}
+    scalars = sorted(name for name in runs if name.startswith("metrics.") and name.removeprefix("metrics.") not in curves)
+    table = pd.DataFrame({"configuration": runs.configuration})
+    for key in keys:
+        table[key] = column(runs, f"params.{key}") if key not in ("model", "data") else column(runs, f"tags.{key}")
+    table["seed"] = pd.to_numeric(column(runs, "params.seed"), errors="coerce")
+    table["status"], table["run_id"], table["counted"] = runs.status, runs.run_id, runs.counted
+    for tag in ("git_sha", "config_hash", "code_version", "data_hash", "best_step", "stopped_step", "converged"):
+        table[tag] = column(runs, f"tags.{tag}")
+    table["stopping_reason"] = runs.stopping
+    for name in scalars:
+        table[name.removeprefix("metrics.")] = runs[name]
+    return table.sort_values(["configuration", "seed"], key=natural).reset_index(drop=True)
+
+
+def per_seed_baseline(runs: pd.DataFrame, metric: str = BASELINE) -> pd.Series:
+    """Copy-last's error once per seed (and data): every run of a seed logs the same value."""
+    if f"metrics.{metric}" not in runs:  # runs from before the harness logged it
+        return pd.Series(dtype=float)
+    return runs.groupby([column(runs, "tags.data"), runs["params.seed"]])[f"metrics.{metric}"].mean()
+
+
+def closed_loop_table(histories: pd.DataFrame, finished: pd.DataFrame, order: list[str]) -> pd.DataFrame:
+    """One row per configuration and closed loop: rollout mse_h at each h, over seeds."""
+    rows = []
+    for label in order:
+        ids = finished.run_id[finished.configuration == label]
+        mine = histories[histories.run_id.isin(ids)]
+        modes = {mode: key for mode, key in MODE_CURVES.items() if (mine.key == key).any()} or {"its own": "rollout/mse_h"}
+        for mode, key in modes.items():
+            points = mine[mine.key == key].pivot_table(index="step", columns="run_id", values="value")
+            row = {"configuration": label, "closed loop": mode}
+            for h, values in points.iterrows():
+                row[f"h={h}"] = cell(key, over_seeds(key, values))
+            rows.append(row)
+    return pd.DataFrame(rows).fillna("—")
