@@ -25,6 +25,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from bench.config import trainer_args  # noqa: F401 (registers trainer/lightning, which the composed configs start from)
 from bench.config.paths import config_dir
 
 # A training short enough for tests: a few batches of the real default config.

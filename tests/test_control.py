@@ -17,6 +17,9 @@ from mlflow import MlflowClient
 from bench.config.components import build
 from bench.control.loop import act, control, first_of_each, outcome, plan_config, play, references
 from bench.control.planner import CEM, frame_cost
+from bench.tracking.selection import EPISODES_ARTIFACT
+from data import SettingError
+from data.control import ActionSpace, ControlEpisode, drawn
 from data.minimal import MinimalSimulator
 from models.copylast import CopyLast
 
@@ -47,6 +50,41 @@ def test_the_oracle_reaches_goals_random_actions_do_not(minimal):
 def test_a_model_blind_to_the_action_plans_no_better_than_random(minimal):
     blind, random = success(minimal, "model", CopyLast()), success(minimal, "random")
     assert blind < 0.5 and abs(blind - random) < 0.2, (blind, random)
+
+
+def test_a_blind_model_ties_every_candidate_and_says_so(minimal):
+    """CopyLast predicts the same frames whatever the action: CEM scores every candidate the same at
+    every step, and the episode counts those steps (a report then labels such models' rows one
+    measurement); the oracle's candidates differ."""
+    plan = plan_config([])
+    (episode,) = minimal.control_episodes(1, plan.context, plan.horizon, plan.seed)
+    cem = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing)
+    blind = act(episode, "model", CopyLast(), cem, minimal.action_space, plan.horizon, plan.blur, np.random.default_rng(0))
+    oracle = act(episode, "oracle", None, cem, minimal.action_space, plan.horizon, plan.blur, np.random.default_rng(0))
+    assert blind["tied"] == len(blind["plan_s"]) > 0 and oracle["tied"] < len(oracle["plan_s"])
+
+
+def test_continuous_cem_refits_its_sampling_distribution():
+    """A box action space: each iteration's elites move the Gaussian's mean and shrink its spread.
+    The goal sequence (0.9, -0.9) three times is far out in the first Gaussian (mean 0, std 0.5):
+    the best of 320 draws from it costs 0.84-1.77 (seeds 0-5; a CEM that never refits), while 10
+    refits of 32 draws each reach 0.007-0.32."""
+    target = torch.tensor([0.9, -0.9]).expand(3, 2)
+    costs = lambda candidates: ((candidates - target) ** 2).flatten(1).sum(-1)  # noqa: E731
+    for seed in range(6):
+        best = CEM(samples=32, iterations=10, elites=4).plan(costs, ActionSpace("box", 2), 3, np.random.default_rng(seed))
+        unrefit = CEM(samples=320, iterations=1, elites=4).plan(costs, ActionSpace("box", 2), 3, np.random.default_rng(seed))
+        assert best.shape == (3, 2) and float(costs(best[None])[0]) < 0.5 < float(costs(unrefit[None])[0]), seed
+
+
+def test_draws_without_a_goal_are_redrawn_and_counted():
+    """A world's draw that has no goal worth acting for (push: no push; line tracer: within
+    tolerance at the start, a success without acting) is left out and counted in the next episode."""
+    marks = [None, "a", None, None, "b", "c"]
+    episodes = list(drawn(3, lambda i: None if marks[i] is None else ControlEpisode(None, torch.zeros(1), torch.zeros(0), torch.zeros(1), 0.0), "never"))
+    assert [episode.redrawn for episode in episodes] == [1, 2, 0]
+    with pytest.raises(SettingError, match=r"^no goal: raise plan.horizon \(40 draws\)$"):
+        list(drawn(2, lambda i: None, "no goal: raise plan.horizon"))
 
 
 def test_a_blurred_cost_prefers_an_object_near_its_goal_to_one_out_of_view():
@@ -102,6 +140,11 @@ def test_a_logged_model_plans_as_a_run_of_its_own(workdir, monkeypatch):
     assert metrics["control/oracle_success"] == 1.0 and metrics["control/plan_s"] > 0
     assert controlled.data.params["plan.episodes"] == "3" and controlled.data.params["model.num_gu"] == "2"
     assert "control_strips.png" in {a.path for a in client.list_artifacts(controlled.info.run_id)}
+    episodes = pd.read_csv(client.download_artifacts(controlled.info.run_id, EPISODES_ARTIFACT, str(workdir)))
+    assert sorted(episodes.groupby("planner").size().items()) == [("model", 3), ("oracle", 3), ("random", 3)]
+    model = episodes[episodes.planner == "model"]
+    assert model.success.mean() == metrics["control/success"] and model.final_distance.mean() == pytest.approx(metrics["control/final_distance"])
+    assert metrics["control/redrawn_episodes"] == 0 and 0 <= metrics["control/tied_share"] < 1  # afa reads the action
 
     # one episode open at a time, each closed after (a line tracer's holds a PyBullet client of ~75 MB):
     # the model's pass builds the 3 episodes, and the references' pass (not cached yet) 3 more

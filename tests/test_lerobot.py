@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -36,7 +38,8 @@ def exported(tmp_path_factory):
     folder = tmp_path_factory.mktemp("lerobot")
     cache = str(folder / "cache")
     export_main(["data=push", *dotlist(PUSH), f"data.cache_dir={cache}", "--out", str(folder / "push")])
-    export_main(["data=minimal", *dotlist(MINIMAL), "--out", str(folder / "minimal")])
+    # the minimal one as a user runs it, in a new interpreter: the command composes its config by itself
+    subprocess.run([sys.executable, "-m", "bench.export", "data=minimal", *dotlist(MINIMAL), "--out", str(folder / "minimal")], check=True, timeout=300)
     return folder
 
 

@@ -15,10 +15,11 @@ from scipy import stats as scipy_stats
 
 from bench.report import build as report, stats
 from bench.tracking import selection
+from bench.tracking.selection import EPISODES_ARTIFACT
 
 CLEAN = {"git_sha": "abc123"}  # one commit, no uncommitted changes
 PLATEAU = {"stopping_reason": "plateau", "converged": "true", "evaluated_checkpoint": "best.ckpt (step 8, val/loss 0.1)"}
-VALIDATIONS = [0.5, 0.3, 0.2, 0.19, 0.1895, 0.189, 0.1885, 0.188]  # flat from the 4th on: a plateau at patience 3
+VALIDATIONS = [0.5, 0.3, 0.2, 0.19, 0.1895, 0.189, 0.1885, 0.1884]  # flat from the 4th on: a plateau at patience 3 that lasts to the end
 
 
 def add_run(client, experiment_id, params: dict, tags: dict, test_mse: float | None, status: str = "FINISHED", val_loss=VALIDATIONS, copylast=2 / 96) -> str:
@@ -298,10 +299,26 @@ def test_a_metric_one_side_lacks_is_named_not_dropped(tmp_path):
     assert "Not scored on cf/mse, which no seed has on both sides: `lerobot` / `push`." in (folder / "report.md").read_text()
 
 
+def control_run(client, experiment_id, trained: str, tags: dict, share: float, status: str = "FINISHED", split: str = "test", episodes: int = 20) -> str:
+    """A bench.control run of `trained`: its control/* metrics, its plan and its episodes (the first
+    `share` of them reached by the model, all by the oracle, every other one by random actions)."""
+    controlled = client.create_run(experiment_id, tags={**tags, "controls_run": trained}).info.run_id
+    reached = round(share * episodes)
+    client.log_batch(controlled, metrics=[Metric("control/success", share, 0, 0), Metric("control/random_success", 0.5, 0, 0), Metric("control/oracle_success", 1.0, 0, 0)],
+                     params=[Param("plan.episodes", str(episodes)), Param("plan.split", split), Param("plan.cache_dir", "/anywhere")])  # fmt: skip
+    rows = [{"episode": i, "planner": "model", "success": i < reached, "final_distance": float(i >= reached), "steps": 5, "tied_steps": 0, "redrawn": 0} for i in range(episodes)]
+    rows += [{"episode": i, "planner": planner, "success": planner == "oracle" or i % 2 == 0, "final_distance": 0.0} for planner in ("random", "oracle") for i in range(episodes)]
+    client.log_text(controlled, pd.DataFrame(rows).to_csv(index=False), EPISODES_ARTIFACT)
+    client.set_terminated(controlled, status)
+    time.sleep(0.01)  # start times in order
+    return controlled
+
+
 def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
     """bench.control's runs are not seeds: each training run carries its latest FINISHED control
     run's control/* metrics (a FAILED one and an older one are not read), and the results table
-    and results.csv show them; a sweep report finds them outside the sweep."""
+    and results.csv show them; a sweep report finds them outside the sweep. Success is contrasted
+    episode by episode (control_episodes.csv), and a report shows the control runs of one plan."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     client = MlflowClient(tracking_uri=uri)
     experiment_id = client.create_experiment("bench")
@@ -312,27 +329,36 @@ def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
         for seed, share in enumerate(shares):
             tags = {"model": model, "data": "minimal", "seed": str(seed), "sweep_id": "c1", "mlflow.parentRunId": parent, **CLEAN, **PLATEAU}
             trained = add_run(client, experiment_id, {"seed": seed}, tags, 0.01 if model == "afa" else 0.02)
+            mine = {"model": model, "data": "minimal", "seed": str(seed), **CLEAN}
             for status, value in (("FINISHED", 0.0), ("FINISHED", share), ("FAILED", 0.5)):  # oldest first
-                controlled = client.create_run(experiment_id, tags={"model": model, "data": "minimal", "seed": str(seed), "controls_run": trained, **CLEAN}).info.run_id
+                controlled = control_run(client, experiment_id, trained, mine, value, status)
                 latest = controlled if (status, value) == ("FINISHED", share) else latest
-                client.log_batch(controlled, metrics=[Metric(name, value, 0, 0) for name in ("control/success", "control/random_success")]
-                                 + [Metric("control/oracle_success", 1.0, 0, 0)])  # fmt: skip
-                client.set_terminated(controlled, status)
-                time.sleep(0.01)  # start times in order
+            if (model, seed) == ("afa", 0):  # a newer plan on the validation episodes, for one model only
+                tuning = control_run(client, experiment_id, trained, mine, 0.0, split="val")
     folder = report.write_report(uri, "c1", tmp_path / "reports")
     summary = pd.read_csv(folder / "summary.csv").set_index("configuration")
-    assert summary.loc["afa", "n"] == 3 and summary.loc["afa", "control/success_centre"] == pytest.approx(0.9)
+    assert summary.loc["afa", "n"] == 3 and summary.loc["afa", "control/success_centre"] == pytest.approx(0.9), "the val plan's 0.0 is not afa's"
     assert summary.loc["prednet", "control/success_centre"] == pytest.approx(0.25) and summary.loc["prednet", "control/oracle_success_centre"] == 1.0
     per_run = pd.read_csv(folder / "results.csv")
     assert sorted(per_run["control/success"]) == sorted(successes["afa"] + successes["prednet"])
     markdown = (folder / "report.md").read_text()
     assert "Control: 6 of the runs' models planned" in markdown and "| control/success " in markdown
+    assert "one plan, `plan.episodes=20, plan.split=test`" in markdown
+    assert "Left out: control runs of other plans (1 of plan.episodes=20, plan.split=val)" in markdown
     assert "| 0.9 (0.652–1) " in markdown.replace("  ", " ")  # afa's row: the arithmetic mean of a share, its interval cut at 1 (0.9 ± 0.25)
-    assert "`afa` / `prednet`: control/success +0.65, 95% CI" in markdown and "higher on 3 of 3 seeds" in markdown
+    # afa reached 14, 14 and 11 episodes that prednet did not, prednet none that afa did not: McNemar's exact p = 2 / 2^39
+    assert "`afa` / `prednet`: control/success +0.650 (95% CI" in markdown and "over 60 paired episodes of 3 seeds; 39 reached by A alone, 0 by B alone" in markdown
     assert "Spearman's rank correlation" not in markdown  # two configurations: no rank to speak of
     (row,) = pd.read_csv(folder / "control_contrasts.csv").itertuples()
-    assert (row.A, row.B, row.n) == ("afa", "prednet", 3) and row.difference == pytest.approx(0.65)
+    assert (row.A, row.B, row.seeds, row.episodes) == ("afa", "prednet", 3, 60) and row.difference == pytest.approx(0.65) and row.p == pytest.approx(2 / 2**39)
+    episodes = pd.read_csv(folder / "control_episodes.csv")
+    assert len(episodes) == 6 * 3 * 20 and set(episodes.planner) == {"model", "random", "oracle"} and tuning not in set(episodes.control_run_id)
     assert "Code: one clean commit, `abc123`, for all 6 runs and the 6 control runs of their models" in markdown
+    tuned = report.write_report(uri, "c1", tmp_path / "tuned", plan=["split=val"])
+    assert "one plan, `plan.episodes=20, plan.split=val`" in (tuned / "report.md").read_text() and "--plan plan.split=val" in (tuned / "report.md").read_text()
+    assert list(pd.read_csv(tuned / "control_episodes.csv").control_run_id.unique()) == [tuning]
+    with pytest.raises(LookupError, match=r"no control run of these runs has the plan plan.split=train"):
+        report.write_report(uri, "c1", tmp_path / "none", plan=["split=train"])
     client.set_tag(latest, "git_sha", "abc123-dirty")  # a control run whose success the table reads came from uncommitted code
     with pytest.raises(LookupError, match=r"MIXED\*\*: the runs and their control runs come from 2 code versions"):
         report.write_report(uri, "c1", tmp_path / "strict", require_clean=True)

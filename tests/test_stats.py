@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -41,20 +42,64 @@ def test_exact_sign_flip_floor():
     assert stats.sign_flip(np.log([0.5, 0.6, 0.7, 0.8, 0.9])) == pytest.approx(0.0625)
 
 
-def test_the_same_gap_on_every_seed_is_not_p_zero():
-    """Shares move in steps of 1/episodes, so a gap can be the same on every seed: the t-test then
-    has no spread and printed p = 0 (or 3.5e-16 where the gaps differ in the 17th digit), a
-    verdict from 2 or 3 seeds. Its p is the exact one, which 3 seeds cannot push below 0.25."""
-    seeds = range(3)
-    same = stats.paired_difference(pd.Series([0.3, 0.5, 0.7], index=seeds), pd.Series([0.2, 0.4, 0.6], index=seeds))
-    assert same.difference == pytest.approx(0.1) and same.low == same.high == same.difference
-    assert same.p == same.p_exact == pytest.approx(0.25)
-    rounding = stats.paired_difference(pd.Series([0.9, 0.8]), pd.Series([0.8, 0.7]))  # gaps 0.1 and 0.09999999999999998
-    assert rounding.p == pytest.approx(0.5)
-    ratio = stats.paired(pd.Series([0.2, 0.4, 0.8]), pd.Series([0.4, 0.8, 1.6]))  # half on every seed
-    assert ratio.ratio == pytest.approx(0.5) and ratio.p == pytest.approx(0.25)
-    none = stats.paired_difference(pd.Series([0.5, 0.5]), pd.Series([0.5, 0.5]))
-    assert none.difference == 0 and none.p == 1.0
+@pytest.mark.parametrize("values", [[1.0, -2.0, 3.0], [0.5, -0.1, 0.2, 0.4], [-0.3, 0.1, -0.2, 0.25, -0.05]])
+def test_sign_flip_of_mixed_signs_is_the_enumerated_p(values):
+    """Seeds on both sides: the exact two-sided p is twice the smaller tail of the 2^n sign-flipped
+    means, enumerated here independently ([1, -2, 3]: 6 of 8 sums reach |2|, p = 0.75). A test that
+    returned its floor 2/2^n whatever the signs passed the all-positive case alone."""
+    observed = np.mean(values)
+    means = np.array([np.mean(np.array(values) * signs) for signs in itertools.product([1, -1], repeat=len(values))])
+    tolerance = 1e-12
+    expected = min(1.0, 2 * min(np.mean(means >= observed - tolerance), np.mean(means <= observed + tolerance)))
+    assert stats.sign_flip(np.array(values)) == pytest.approx(expected)
+    if values == [1.0, -2.0, 3.0]:
+        assert expected == pytest.approx(0.75)
+
+
+def test_interval_uses_the_t_quantile_of_its_seeds():
+    """Five seeds: the 95% interval is the mean log-ratio +- t(4) = 2.7764 (a table's value) times
+    its standard error; 1.96, the normal quantile, gives a narrower one that passes an order check."""
+    logs = np.array([-0.2, -0.1, -0.15, -0.3, -0.05])
+    b = pd.Series([0.01, 0.02, 0.03, 0.04, 0.05])
+    result = stats.paired(b * np.exp(logs), b)
+    half = 2.7764451051977987 * logs.std(ddof=1) / math.sqrt(5)
+    assert result.low == pytest.approx(math.exp(logs.mean() - half)) and result.high == pytest.approx(math.exp(logs.mean() + half))
+    assert result.p == pytest.approx(scipy_stats.ttest_1samp(logs, 0.0).pvalue)  # a spread above rounding: the plain t-test
+
+
+def test_verdicts_are_monotone_down_to_every_seed_the_same():
+    """An effect at least as large and as consistent is never less significant. The same log-ratio
+    -0.72 on three seeds has no spread; it used to take the exact p (0.25: no difference shown),
+    while a noisier -0.72, -0.72, -0.80 got the t-test's 0.0013. Now its spread is the float32
+    rounding of a logged error (2^-23 / sqrt(6)), and p is the t-test's: for 2 degrees of freedom,
+    two-sided p = 1 - t / sqrt(t^2 + 2)."""
+    b = pd.Series([0.01, 0.02, 0.04])
+    same = stats.paired(b * math.exp(-0.72), b)
+    noisier = stats.paired(b * np.exp([-0.72, -0.72, -0.80]), b)
+    t = 0.72 / (2.0**-23 / math.sqrt(6) / math.sqrt(3))
+    assert same.p == pytest.approx(1 - t / math.sqrt(t**2 + 2), rel=1e-3) and 0 < same.p < 1e-9
+    assert noisier.p == pytest.approx(scipy_stats.ttest_1samp(np.log(noisier.ratio) * 0 + [-0.72, -0.72, -0.80], 0).pvalue, rel=1e-6)
+    assert same.p < noisier.p < 0.05
+    assert same.p_exact == noisier.p_exact == pytest.approx(0.25)  # printed beside: what 3 seeds can show without a model
+    none = stats.paired(b, b)
+    assert none.ratio == 1 and none.p == 1.0
+
+
+def test_success_is_contrasted_episode_by_episode():
+    """Every controlled model plays the same episodes: A reaches 5 of 50 more than B on each of 3
+    seeds, and nothing B reaches. On seed means that is a gap of 0.1 three times, which the exact
+    test cannot push below 0.25; episode by episode it is 15 episodes to 0, McNemar's exact p =
+    2 / 2^15."""
+    rows = [{"seed": seed, "episode": episode, "success": episode < 20 + 5 * (side == "a")} for seed in range(3) for episode in range(50) for side in "a"]
+    a = pd.DataFrame(rows)
+    b = a.assign(success=a.episode < 20)
+    result = stats.episode_contrast(a, b)
+    assert (result.seeds, result.episodes, result.a_only, result.b_only) == (3, 150, 15, 0)
+    assert result.difference == pytest.approx(0.1) and result.p == pytest.approx(2 / 2**15)
+    assert 0 < result.low <= 0.1 <= result.high <= 0.2
+    flipped = stats.episode_contrast(b, a)
+    assert flipped.difference == pytest.approx(-0.1) and flipped.p == pytest.approx(result.p)
+    assert stats.episode_contrast(a, a).p == 1.0 and stats.episode_contrast(a, a).low == 0.0
 
 
 def test_interval_of_an_error_never_goes_below_zero():
@@ -74,10 +119,12 @@ def test_interval_of_an_error_never_goes_below_zero():
 
 def test_holm_steps_down():
     """Holm multiplies the k-th smallest p by (m - k + 1) and keeps the sequence monotone; NaN
-    (a contrast with one seed) is not part of the family."""
+    (a contrast with one seed) is not part of the family. 0.01, 0.04, 0.045 is where Holm's
+    step-down (0.03, 0.08, 0.08) and Hochberg's step-up (0.03, 0.045, 0.045) part."""
     adjusted = stats.holm([0.01, 0.03, 0.02, math.nan, 0.5])
     np.testing.assert_allclose(adjusted[[0, 1, 2, 4]], [0.04, 0.06, 0.06, 0.5])
     assert math.isnan(adjusted[3])
+    np.testing.assert_allclose(stats.holm([0.045, 0.01, 0.04]), [0.08, 0.03, 0.08])
 
 
 def test_plateau_rule_matches_the_callback():
@@ -92,16 +139,30 @@ def test_plateau_rule_matches_the_callback():
     assert stops.index(True) == 6 and callback.plateaued
 
 
-def test_a_share_is_contrasted_by_its_paired_difference():
-    """control/success is a share: 0 is an ordinary value. A log ratio drops every seed where B
-    reached no goal (here two of three); the paired difference keeps them all."""
-    a = pd.Series([0.9, 1.0, 0.8], index=[0, 1, 2])
-    b = pd.Series([0.0, 0.1, 0.0], index=[0, 1, 2])
-    assert stats.paired(a, b).n == 1  # what a ratio would have left
-    result = stats.paired_difference(a, b)
-    assert result.n == 3 and result.a_higher == 3 and result.difference == pytest.approx(0.8667, abs=1e-4)
-    assert result.p == pytest.approx(scipy_stats.ttest_rel(a, b).pvalue) and result.p_exact == pytest.approx(0.25)
-    assert result.low < result.difference < result.high
+def test_relative_min_delta_is_sign_safe():
+    """A negative val/loss (a plug-in model's NLL) that gets worse, -1.0 then -0.995: as a share of
+    the best (best * (1 - min_delta) = -0.99) each was an improvement, and training never stopped.
+    Relative to |best| it must go below -1.01 to improve."""
+    losses = [-1.0, -0.995, -0.995, -0.995, -0.995]
+    assert stats.plateau_at(losses, patience=3, min_delta=0.01) == 3
+    assert stats.plateau_at([-1.0, -1.02, -1.04, -1.06], patience=2, min_delta=0.01) is None  # 2% better each time
+    callback = PlateauStopping(patience=3, min_delta=0.01)
+    stops = [callback._evaluate_stopping_criteria(torch.tensor(loss))[0] for loss in losses]
+    assert stops.index(True) == 3
+
+
+def test_convergence_is_judged_by_how_the_run_ended():
+    """A run logged before early stopping existed is judged by its last validations: the rule would
+    have fired at the sixth of these, but the run then halved its loss and was still learning."""
+    from bench.report.verdicts import stopping
+
+    runs = pd.DataFrame({"run_id": ["a", "b"], "status": "FINISHED", "tags.evaluated_checkpoint": "best.ckpt", "tags.stopping_reason": "",
+                         "params.train.patience": "5", "params.train.min_delta": "0.01"})  # fmt: skip
+    learning = [1.0, 0.995, 0.994, 0.993, 0.992, 0.991, 0.5, 0.3]
+    flat = [1.0, 0.5, 0.499, 0.498, 0.497, 0.496, 0.495]
+    histories = pd.DataFrame([{"run_id": run, "key": "val/loss", "step": step, "value": value} for run, losses in (("a", learning), ("b", flat)) for step, value in enumerate(losses)])
+    assert stats.plateau_at(learning, 5, 0.01) == 5
+    assert list(stopping(runs, histories)) == ["budget (judged)", "plateau (judged)"]
 
 
 def test_rank_correlation_of_error_and_success_across_configurations():
@@ -113,6 +174,26 @@ def test_rank_correlation_of_error_and_success_across_configurations():
     assert rank_line(summary.iloc[1:]) is None and rank_line(summary[["test/mse_centre"]]) is None
 
 
+@pytest.mark.parametrize(
+    ("pairs", "exact"),
+    [
+        # the committed control studies' six configurations (test/mse, control/success), with ties:
+        # scipy's t approximation printed p = 0.021 and 0.0051
+        ([(0.0001521, 1.0), (0.000146, 1.0), (0.0057451, 0.2533), (0.0002693, 1.0), (0.0208333, 0.2533), (0.0055134, 0.2533)], 72 / 720),
+        ([(0.0044698, 0.276), (0.0037816, 0.36), (0.0138639, 0.088), (0.0039284, 0.336), (0.0256315, 0.088), (0.0140021, 0.088)], 12 / 720),
+    ],
+)
+def test_rank_correlation_p_is_exact_over_every_ordering(pairs, exact):
+    """The p counts the orderings of the 6 successes whose |rho| reaches the observed one, here
+    enumerated independently of scipy's permutation_test."""
+    x, y = map(np.array, zip(*pairs))
+    rho, p, how = stats.rank_correlation(x, y)
+    observed = abs(scipy_stats.spearmanr(x, y).statistic)
+    reached = sum(abs(scipy_stats.spearmanr(x, y[list(order)]).statistic) >= observed - 1e-12 for order in itertools.permutations(range(6)))
+    assert reached / 720 == pytest.approx(exact)
+    assert p == pytest.approx(exact) and how == "exact over all 720 orderings"
+
+
 def test_a_cut_interval_is_printed_as_its_range():
     """An error that is exactly 0 on one seed falls back to the arithmetic interval, cut at 0; printed
     as centre ± half its range it read 0.0067 ± 0.018 for these three, whose low end is below zero."""
@@ -120,6 +201,6 @@ def test_a_cut_interval_is_printed_as_its_range():
 
     cut = stats.interval([0.0, 0.0001, 0.02])
     text = cell("test/mse", cut)
-    assert text == f"{cut.centre:.4g} (0–{cut.high:.3g})"
+    assert text == f"{cut.centre:.4g} (0–{cut.high:.3g})ᵃ", "a range, marked as not the log scale"
     assert "±" not in text
     assert "±" in cell("test/psnr", stats.interval([30.0, 31.0, 33.0], log_scale=False))

@@ -1,4 +1,5 @@
-"""Every trainable model learns: a short training on the minimal world beats the blank frame.
+"""Every trainable model learns: a short training on the minimal world beats the blank frame, and
+AFA-PredNet goes below the floor that no model blind to the action can pass.
 
 A model that predicts a blank frame scores 1/96 there, half of copy-last's 2/96; the action-blind
 floor is 0.5/96 and a model that uses the action goes below it. ConvLSTM with a sigmoid readout
@@ -17,23 +18,26 @@ from bench.run.metrics import Evaluation
 from bench.run.task import PredictionTask
 
 BLANK = 1 / 96
-STEPS = 60  # Adam steps of batch 32 at the default lr; every model is below 0.75/96 by then
+BLIND_FLOOR = 0.5 / 96  # the best a model that ignores the action can do on random right/down moves
+STEPS = 60  # Adam steps of batch 32 at the default lr per epoch; every model is below 0.75/96 after one
 
 
-TRAINED: dict[tuple, float] = {}  # (overrides, bf16) -> test/mse: the bf16 test reuses fp32's run
+TRAINED: dict[tuple, dict] = {}  # (overrides, bf16, epochs) -> test metrics: the bf16 test reuses fp32's run
 
 
-def short_training(make_cfg, overrides: list[str], bf16: bool = False) -> float:
-    """test/mse after STEPS training steps through the harness's objective, on the real config;
-    `bf16`: every forward under torch.autocast(bfloat16), as lightning.Trainer(precision="bf16-mixed") runs it."""
-    if (tuple(overrides), bf16) in TRAINED:
-        return TRAINED[tuple(overrides), bf16]
+def short_training(make_cfg, overrides: list[str], bf16: bool = False, epochs: int = 1) -> dict[str, float]:
+    """The test metrics after `epochs` x STEPS training steps through the harness's objective, on the
+    real config; `bf16`: every forward under torch.autocast(bfloat16), as
+    lightning.Trainer(precision="bf16-mixed") runs it."""
+    key = (tuple(overrides), bf16, epochs)
+    if key in TRAINED:
+        return TRAINED[key]
     cfg = make_cfg([*overrides, "data.num_sequences.train=1920", "data.num_sequences.val=32", "data.num_sequences.test=128"])
     torch.manual_seed(0)
     datamodule, model = prepare(cfg)
     task = PredictionTask(model, instantiate(cfg.optim), None)
     optimizer = task.configure_optimizers()
-    for batch in datamodule.train_dataloader():  # 60 batches
+    for batch in (batch for _ in range(epochs) for batch in datamodule.train_dataloader()):  # 60 batches an epoch
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             loss, _ = task.objective(batch)
         optimizer.zero_grad()
@@ -43,18 +47,28 @@ def short_training(make_cfg, overrides: list[str], bf16: bool = False) -> float:
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         for batch in datamodule.test_dataloader():
             evaluation.update(model, batch)
-    TRAINED[tuple(overrides), bf16] = evaluation.compute()[0]["test/mse"]
-    return TRAINED[tuple(overrides), bf16]
+    TRAINED[key] = evaluation.compute()[0]
+    return TRAINED[key]
 
 
 @pytest.mark.parametrize("model", ["prednet", "afa", "concat", "convlstm", "convlstm_concat"])
 def test_every_trainable_model_beats_the_blank_frame(make_cfg, model):
-    mse = short_training(make_cfg, [f"model={model}"])
+    mse = short_training(make_cfg, [f"model={model}"])["test/mse"]
     assert mse < 0.9 * BLANK, f"{model}: test/mse {mse:.5f} after {STEPS} steps, blank frame {BLANK:.5f}"
 
 
 @pytest.mark.parametrize("model", ["afa"])
 def test_bf16_mixed_learns_as_fp32_does(make_cfg, model):
     """bf16-mixed trains to within 20% of fp32's test/mse after the same steps (and below the blank frame)."""
-    fp32, bf16 = (short_training(make_cfg, [f"model={model}"], bf16=bf16) for bf16 in (False, True))
+    fp32, bf16 = (short_training(make_cfg, [f"model={model}"], bf16=bf16)["test/mse"] for bf16 in (False, True))
     assert bf16 < 0.9 * BLANK and abs(bf16 - fp32) < 0.2 * fp32, f"{model}: bf16 test/mse {bf16:.5f}, fp32 {fp32:.5f}"
+
+
+def test_afa_uses_the_action(make_cfg):
+    """Below the blank frame is not enough: prednet gets there, and so would an AFA whose action
+    path learned nothing. After 2 x STEPS steps AFA is below the action-blind floor (0.0018 here
+    against 0.0052) and its prediction changes with the action (cf/sensitivity 0.015; exactly 0
+    for an action-blind model)."""
+    metrics = short_training(make_cfg, ["model=afa"], epochs=2)
+    assert metrics["test/mse"] < BLIND_FLOOR, f"afa: test/mse {metrics['test/mse']:.5f} after {2 * STEPS} steps, action-blind floor {BLIND_FLOOR:.5f}"
+    assert metrics["cf/sensitivity"] > 1e-3

@@ -22,11 +22,10 @@ import time
 
 import numpy as np
 import torch
-from hydra import compose, initialize_config_dir
 
 from bench import quiet
 from bench.config.components import build, set_up
-from bench.config.paths import config_dir
+from bench.config.paths import compose_config
 from bench.errors import ConfigError
 from data import SettingError
 from data.datamodule import SPLITS
@@ -55,8 +54,7 @@ def episodes_of(datamodule) -> dict[str, list[dict[str, np.ndarray]]]:
 
 
 def export(overrides: list[str], out: str, codec: str, pix_fmt: str, crf: int) -> None:
-    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=overrides)
+    cfg = compose_config(overrides)
     world = cfg.data._target_.rsplit(".", 1)[-1]
     if world == "LeRobotDataModule":
         raise ConfigError("data=lerobot is already a LeRobotDataset: export a generated world (data=minimal, linetracer or push)")

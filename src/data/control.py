@@ -14,11 +14,15 @@ can use the true world as its model (the oracle): `save()` then `restore()` must
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 import torch
+
+from data import SettingError
 
 
 class Simulator(Protocol):
@@ -66,3 +70,22 @@ class ControlEpisode:
     actions: torch.Tensor  # [context - 1, A]: a_0 .. a_{c-2}
     goal: torch.Tensor  # [C, H, W]: the frame `horizon` steps after the context's last
     tolerance: float  # success: simulator.distance() <= tolerance
+    redrawn: int = 0  # draws left out before this one: no goal to act for (push: no push; line tracer: solved at the start)
+
+
+def drawn(count: int, draw: Callable[[int], ControlEpisode | None], none: str) -> Iterator[ControlEpisode]:
+    """`count` episodes from draw(0), draw(1), ...: a draw that gives None (no goal worth acting for)
+    is left out and counted in the next episode's `redrawn`. After 20 * count draws, SettingError
+    with the message `none` (what was not found and the fix)."""
+    found, index, skipped = 0, 0, 0
+    while found < count:
+        if index >= 20 * count:
+            raise SettingError(f"{none} ({index} draws)")
+        episode = draw(index)
+        index += 1
+        if episode is None:
+            skipped += 1
+            continue
+        found += 1
+        yield dataclasses.replace(episode, redrawn=skipped)
+        skipped = 0

@@ -43,6 +43,7 @@ from bench.errors import ConfigError
 from bench.evaluate import load_logged, run_command
 from bench.run import figures, ranks
 from bench.tracking.provenance import source_tags
+from bench.tracking.selection import EPISODES_ARTIFACT
 from bench.tracking.store import RetryingClient, ensure_experiment, latest_run, log_config, log_results
 from bench.tracking.uris import where_to_view
 from data import cache
@@ -76,7 +77,7 @@ def plan_config(overrides: list[str]):
 def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: int, blur: float, generator: np.random.Generator) -> dict:
     """One episode with one planner: the simulator is put back where it started afterwards."""
     simulator, start = episode.simulator, episode.simulator.save()
-    frames, actions, plan_s = list(episode.frames), list(episode.actions), []
+    frames, actions, plan_s, tied = list(episode.frames), list(episode.actions), [], 0
     cost = frame_cost(episode.goal, blur)
     for step in range(horizon):
         if simulator.distance() <= episode.tolerance:
@@ -89,13 +90,17 @@ def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: 
             costs = model_costs(model, torch.stack(frames), past, cost) if planner == "model" else simulator_costs(simulator, cost)
             action = cem.plan(costs, space, horizon - step, generator)[0]
             plan_s.append(time.perf_counter() - started)
+            tied += cem.tied
         simulator.act(action)
         frames.append(simulator.observe())
         actions.append(action)
     distance = simulator.distance()
     simulator.restore(start)
     executed = actions[len(episode.actions) :]
-    return {"success": distance <= episode.tolerance, "distance": distance, "plan_s": plan_s, "frames": frames, "actions": executed, "goal": episode.goal}
+    return {
+        "success": distance <= episode.tolerance, "distance": distance, "plan_s": plan_s, "tied": tied, "redrawn": episode.redrawn,
+        "frames": frames, "actions": executed, "goal": episode.goal,
+    }  # fmt: skip
 
 
 def play(episodes: Iterable[ControlEpisode], planners: tuple[str, ...], model, cem: CEM, space, plan) -> dict[str, list[dict]]:
@@ -119,6 +124,20 @@ def outcome(done: list[dict]) -> dict[str, torch.Tensor]:
         "distance": torch.tensor([r["distance"] for r in done], dtype=torch.float64),
         "plan_s": torch.tensor([s for r in done for s in r["plan_s"]], dtype=torch.float64),
     }
+
+
+def episodes_table(planned: list[dict], shared: dict[str, dict[str, torch.Tensor]]):
+    """One row per episode and planner (EPISODES_ARTIFACT): whether it reached the goal and the
+    distance left; for the model also the steps it acted, those on which CEM's candidates all tied,
+    and the draws left out before the episode. The planners played the same episodes from the same
+    state, so a report pairs them (and two models) episode by episode."""
+    import pandas as pd
+
+    rows = [{"episode": i, "planner": "model", "success": bool(r["success"]), "final_distance": r["distance"], "steps": len(r["actions"]),
+             "tied_steps": r["tied"], "redrawn": r["redrawn"]} for i, r in enumerate(planned)]  # fmt: skip
+    for planner, result in shared.items():
+        rows += [{"episode": i, "planner": planner, "success": bool(s), "final_distance": float(d)} for i, (s, d) in enumerate(zip(result["success"], result["distance"]))]
+    return pd.DataFrame(rows, columns=["episode", "planner", "success", "final_distance", "steps", "tied_steps", "redrawn"])
 
 
 def code_hash() -> str:
@@ -172,6 +191,9 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
         scalars[f"{prefix}final_distance"] = float(result["distance"].mean())
         if planner != "random":
             scalars[f"{prefix}plan_s"] = float(result["plan_s"].mean()) if len(result["plan_s"]) else 0.0
+    steps = sum(len(r["plan_s"]) for r in planned)
+    scalars["control/tied_share"] = sum(r["tied"] for r in planned) / steps if steps else 0.0  # 1: the model ignores the action
+    scalars["control/redrawn_episodes"] = float(sum(r["redrawn"] for r in planned))
 
     known = source.data.tags
     tags = {key: known[key] for key in ("model", "data", "seed") if key in known}
@@ -180,6 +202,7 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     try:
         log_config(client, new_id, OmegaConf.merge(cfg, {"plan": plan}))
         log_results(client, new_id, scalars, {})
+        client.log_text(new_id, episodes_table(planned, shared).to_csv(index=False), EPISODES_ARTIFACT)
         shown = [(f"{'success' if r['success'] else 'failure'} (episode {i})", r) for i, r in first_of_each(planned)]
         if shown:
             client.log_figure(new_id, figures.control_strips(shown, space), "control_strips.png")

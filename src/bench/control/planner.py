@@ -82,10 +82,14 @@ def simulator_costs(simulator: Simulator, cost: Callable[[Tensor], Tensor]) -> C
 
 
 class CEM:
+    """`plan` returns the best sequence; `tied` says whether its last call scored every candidate of
+    every iteration the same (a model that ignores the action): the plan is then its first draw."""
+
     def __init__(self, samples: int, iterations: int, elites: int, smoothing: float = 0.1):
         if not 1 <= elites <= samples:
             raise ValueError(f"plan.elites={elites}: use 1 to plan.samples={samples}")
         self.samples, self.iterations, self.elites, self.smoothing = samples, iterations, elites, smoothing
+        self.tied = False
 
     def plan(self, costs: Costs, space: ActionSpace, steps: int, generator: np.random.Generator) -> Tensor:
         """The best sequence found, [steps, A]."""
@@ -93,7 +97,7 @@ class CEM:
             probs = np.full((steps, space.dim), 1.0 / space.dim)
         else:
             mean, std = np.zeros((steps, space.dim)), np.full((steps, space.dim), 0.5)
-        best, best_cost = None, float("inf")
+        best, best_cost, self.tied = None, float("inf"), True
         for _ in range(self.iterations):
             if space.kind == "discrete":
                 draws = (probs.cumsum(-1)[None] > generator.random((self.samples, steps, 1))).argmax(-1)
@@ -101,6 +105,7 @@ class CEM:
             else:
                 candidates = torch.from_numpy(np.clip(generator.normal(mean, std, (self.samples, steps, space.dim)), -1, 1).astype(np.float32))
             scores = costs(candidates)
+            self.tied = self.tied and bool((scores == scores[0]).all())
             order = torch.argsort(scores, stable=True)[: self.elites]
             if scores[order[0]] < best_cost:
                 best, best_cost = candidates[order[0]], float(scores[order[0]])

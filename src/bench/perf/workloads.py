@@ -14,11 +14,10 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import DictConfig
 
-from bench.config.paths import config_dir
+from bench.config import paths
 from bench.run.task import objective
 
 MODELS = ("prednet", "afa", "concat", "convlstm", "convlstm_concat")  # copy-last has nothing to train
@@ -71,8 +70,7 @@ def median(values: list[float]) -> float:
 
 @functools.cache
 def compose_config(overrides: tuple[str, ...]) -> DictConfig:
-    with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides))
+    return paths.compose_config(list(overrides))
 
 
 def size_config(name: str, size: str, settings: tuple[str, ...] = (), batch: int | None = None) -> DictConfig:

@@ -30,14 +30,15 @@ import pandas as pd
 from bench.report import plots as report_plots
 from bench.report.render import to_html, to_markdown
 from bench.report.sections import (
-    CLOSED_LOOP_NOTE, CONTRASTS_NOTE, CURVES_NOTE, DEVIATIONS_NOTE, HEADLINE_NOTE, LEARNING_NOTE, RESULTS_NOTE, SUCCESS_NOTE,
-    code_state, deviations, failures, fixed, following_seed, overview, portable, swept_values,
+    CLOSED_LOOP_NOTE, CURVES_NOTE, DEVIATIONS_NOTE, HEADLINE_NOTE, LEARNING_NOTE, RESULTS_NOTE, SUCCESS_NOTE,
+    code_state, contrasts_note, deviations, failures, fixed, following_seed, overview, portable, swept_values,
 )  # fmt: skip
 from bench.report.tables import MODE_CURVES, closed_loop_table, counted, per_run, per_seed_baseline, results
 from bench.report.verdicts import (
-    HEADLINE, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines, unscored,
+    HEADLINE, blind_planners, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines,
+    unscored,
 )  # fmt: skip
-from bench.tracking.selection import Selection, column, labels, select_runs, settings_of, swept_keys
+from bench.tracking.selection import EPISODES_ARTIFACT, Selection, column, labels, select_runs, settings_of, swept_keys
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,13 +49,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--require-clean", action="store_true", help="refuse unless every run comes from one commit with no uncommitted code or config (how the committed reports are made)")
     parser.add_argument("--require-converged", action="store_true", help="refuse if a trained run ended on its budget (or time limit) still improving")
     parser.add_argument("--contrast", action="append", metavar="'A / B'", help="a contrast to score instead of the declared ones (repeatable; e.g. 'afa / prednet', '* / copy-last')")
+    parser.add_argument("--plan", action="append", metavar="K=V", help="show the control runs of this plan (repeatable, e.g. split=val); default: the plan of most of the runs' control runs")
     args = parser.parse_args(argv)
     database = args.tracking_uri.removeprefix("sqlite:///")
     if args.tracking_uri.startswith("sqlite:///") and not Path(database).is_file():  # MLflow would create an empty one
         print(f"error: --tracking-uri={args.tracking_uri}: no MLflow database at {Path(database).resolve()}", file=sys.stderr)
         return 2
     try:
-        folder = write_report(args.tracking_uri, args.target, args.out, args.require_clean, args.require_converged, args.contrast)
+        folder = write_report(args.tracking_uri, args.target, args.out, args.require_clean, args.require_converged, args.contrast, args.plan)
     except LookupError as error:
         print(f"error: {error.args[0]}", file=sys.stderr)
         return 2
@@ -63,15 +65,18 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def write_report(
-    uri: str, target: str, reports_dir: str | Path = "reports", require_clean: bool = False, require_converged: bool = False, contrasts: list[str] | None = None
+    uri: str, target: str, reports_dir: str | Path = "reports", require_clean: bool = False, require_converged: bool = False,
+    contrasts: list[str] | None = None, plan: list[str] | None = None,
 ) -> Path:
     """Write the report of `target` to reports_dir/target/ (and to its parent run); returns the folder.
     With `require_clean`, raise LookupError unless all runs come from one clean commit; with
-    `require_converged`, unless every trained run stopped on a plateau."""
+    `require_converged`, unless every trained run stopped on a plateau; `plan` (plan.K=V or K=V)
+    chooses the control runs shown."""
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(tracking_uri=uri)
-    selection = select_runs(client, uri, target)
+    plan = [spec if spec.startswith("plan.") else f"plan.{spec}" for spec in plan or []]
+    selection = select_runs(client, uri, target, plan)
     selection.contrasts = contrasts or selection.contrasts
     clean, code = code_state(selection.runs)
     if require_clean and not clean:
@@ -87,11 +92,11 @@ def write_report(
     from bench.config.identity import redact  # lazily: it imports lightning
 
     flags = (" --require-clean" if require_clean else "") + (" --require-converged" if require_converged else "")
-    flags += "".join(f" --contrast '{spec}'" for spec in contrasts or [])
+    flags += "".join(f" --contrast '{spec}'" for spec in contrasts or []) + "".join(f" --plan {spec}" for spec in plan)
     selection.rebuilt_by = f"python -m bench.report {target} --tracking-uri {portable(redact(uri))}" + flags
     folder = Path(reports_dir) / re.sub(r"[^\w.-]", "_", target)
     folder.mkdir(parents=True, exist_ok=True)
-    blocks, tables = build(selection, histories, folder)
+    blocks, tables = build(selection, histories, control_episodes(client, selection.runs), folder)
     for name, table in tables.items():
         table.to_csv(folder / f"{name}.csv", index=False)
     (folder / "report.md").write_text(to_markdown(blocks))
@@ -101,7 +106,7 @@ def write_report(
     return folder
 
 
-def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[list, dict[str, pd.DataFrame]]:
+def build(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame, folder: Path) -> tuple[list, dict[str, pd.DataFrame]]:
     """The report's blocks (see to_markdown) and its tables by file name; writes the plots into `folder`."""
     runs = selection.runs
     if runs.empty:
@@ -115,7 +120,8 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
     failed = runs[runs.status != "FINISHED"]
     summary, shown = results(runs, settings, keys, order)
     pairs, unmatched = expand(selection.contrasts, order, finished)
-    scored, successes = contrasts(finished, pairs), success_contrasts(finished, pairs)
+    episodes = episodes.merge(finished[["run_id", "configuration"]], on="run_id")[["configuration", *episodes.columns]] if len(episodes) else episodes
+    scored, successes = contrasts(finished, pairs), success_contrasts(finished, pairs, episodes)
 
     blocks: list = [("h1", f"Report: {selection.name}"), ("list", overview(selection, runs, finished, failed))]
     swept = [f"`{key}`: {', '.join(map(str, values))}" for key, values in swept_values(settings, runs, keys)] + following_seed(runs)
@@ -124,13 +130,14 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
     blocks += [("h2", "Results"), ("p", RESULTS_NOTE), ("table", shown)]
     if not finished.empty:
         family = "declared by the preset (`report.contrasts`)" if selection.contrasts else "every configuration against copy-last, then every pair (no contrasts declared)"
-        blocks += [("h2", "Contrasts, paired by seed"), ("p", f"The contrasts {family}. " + CONTRASTS_NOTE)]
+        blocks += [("h2", "Contrasts, paired by seed"), ("p", f"The contrasts {family}. " + contrasts_note(scored.n))]
         blocks += [("list", (contrast_lines(scored) or ["No contrast had a seed in common."]) + unscored(finished, pairs, scored))]
         blocks += [("list", [f"`{spec}` matched no configuration" for spec in unmatched])] if unmatched else []
         blocks += [("table", contrast_table(scored))] if len(scored) else []
-        ranked = rank_line(summary)
+        ranked, blind = rank_line(summary), blind_planners(episodes)
         if len(successes) or ranked:
-            blocks += [("h2", "Control: goals reached (bench.control)"), ("p", SUCCESS_NOTE), ("list", [*([ranked] if ranked else []), *success_lines(successes)])]
+            lines = [line for line in (ranked, blind) if line] + success_lines(successes)
+            blocks += [("h2", "Control: goals reached (bench.control)"), ("p", SUCCESS_NOTE), ("list", lines)]
         report_plots.plot_curves(histories, finished, order, folder / "curves.png")
         report_plots.plot_headline(finished, order, keys, HEADLINE, per_seed_baseline(finished), folder / "headline.png")
         if report_plots.plot_learning(histories, finished, order, folder / "learning.png"):
@@ -140,7 +147,31 @@ def build(selection: Selection, histories: pd.DataFrame, folder: Path) -> tuple[
         blocks += [("h2", "Closed loop, step by step (rollout mse_h)"), ("p", CLOSED_LOOP_NOTE), ("table", closed_loop_table(histories, finished, order))]
     blocks += [("h2", "Deviations from the papers"), ("p", DEVIATIONS_NOTE), deviations(runs)]
     blocks += [("h2", "Failed runs"), failures(failed, settings, keys)]
-    return blocks, {"results": per_run(runs, keys), "summary": summary, "contrasts": scored, **({"control_contrasts": successes} if len(successes) else {})}
+    tables = {"results": per_run(runs, keys), "summary": summary, "contrasts": scored}
+    return blocks, tables | ({"control_contrasts": successes} if len(successes) else {}) | ({"control_episodes": episodes} if len(episodes) else {})
+
+
+EPISODE_COLUMNS = ["seed", "run_id", "control_run_id", "episode", "planner", "success", "final_distance", "steps", "tied_steps", "redrawn"]
+
+
+def control_episodes(client, runs: pd.DataFrame) -> pd.DataFrame:
+    """Every shown control run's episodes (its EPISODES_ARTIFACT), one row per episode and planner,
+    with the training run and its seed: control_episodes.csv, from which the success contrasts are
+    scored. A control run made before bench.control logged its episodes has none."""
+    import tempfile
+
+    from mlflow.exceptions import MlflowException
+
+    frames = []
+    for index in runs.index[column(runs, "control_run_id") != ""]:
+        run_id, control_id = runs.at[index, "run_id"], runs.at[index, "control_run_id"]
+        with tempfile.TemporaryDirectory() as folder:
+            try:
+                table = pd.read_csv(client.download_artifacts(control_id, EPISODES_ARTIFACT, folder))
+            except (MlflowException, OSError):
+                continue
+        frames.append(table.assign(seed=int(runs.at[index, "params.seed"]), run_id=run_id, control_run_id=control_id))
+    return pd.concat(frames, ignore_index=True)[EPISODE_COLUMNS] if frames else pd.DataFrame(columns=EPISODE_COLUMNS)
 
 
 def curves(client, finished: pd.DataFrame) -> pd.DataFrame:

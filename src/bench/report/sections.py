@@ -17,22 +17,12 @@ from bench.tracking.selection import Selection, column, natural, seeded_keys
 RESULTS_NOTE = (
     "Errors (MSE, MAE, rollout, cf/mse, cf/sensitivity): geometric mean over seeds with its 95% confidence interval "
     "(t interval of the mean log error, so it never goes below zero); where a value is 0 (an action-blind model's "
-    "cf/sensitivity), the arithmetic mean with its t interval, cut at 0 (printed as a range). Shares (control/*): the "
+    "cf/sensitivity), the arithmetic mean with its t interval, cut at 0 (printed as a range, marked ᵃ). Shares (control/*): the "
     "arithmetic mean, its interval cut at 0 and 1. PSNR and SSIM: mean ± 95% half-width. "
     "n = seeds that finished (each counts its newest finished run); `at budget` counts runs that ended on their step or epoch budget still improving. "
     "Lower is better for MSE, higher for PSNR and SSIM; per-pixel means over t ≥ 1. The copy-last row is "
     "`baseline/copylast_mse` (x̂_t = x_{t−1} on the same test batches), one value per seed, one row per world; beside a subset's "
     "`test/mse_<subset>`, copy-last on the same frames."
-)
-CONTRASTS_NOTE = (
-    "The runs of one seed share their data (every world draws it from `seed`), so each contrast A / B is scored seed by "
-    "seed: the ratio is the geometric mean of A's metric over B's on the same seed, with its 95% CI; p is the paired "
-    "t-test on the log-ratios, beside the exact sign-flip (permutation) test of the same (its smallest possible value is "
-    "2/2^n: 0.0625 at n = 5); Holm p is the t-test's p adjusted by Holm's step-down method over the family of contrasts "
-    "of that metric (where every seed has the same ratio, the t-test has no spread: p is then the exact p). "
-    "A verdict says lower or higher only where Holm p < 0.05; `A lower` counts the seeds where A's "
-    "error is below B's. Against copy-last, test/mse uses each run's own `baseline/copylast_mse`; the other metrics "
-    "use the copylast runs of the same seeds, where the sweep has them."
 )
 LEARNING_NOTE = (
     "Validation loss (the training objective, on its own scale per model) and one-step validation MSE at every "
@@ -44,9 +34,12 @@ CURVES_NOTE = (
     "(copy-last dashed). Right: closed-loop error `rollout/mse_h` at the h-th step after the context (h = 1 is one step ahead from true frames)."
 )
 SUCCESS_NOTE = (
-    "control/success (bench.control) is a share of episodes, where 0 and 1 are ordinary values, so its contrasts are the mean "
-    "paired difference A - B over seeds with its 95% t interval, the paired t-test's p adjusted by Holm over these contrasts, "
-    "and the exact sign-flip p (at least 2/2^n: 0.25 at 3 seeds; where every seed has the same gap, p is the exact p)."
+    "control/success (bench.control) is the share of episodes that reached the goal. Every controlled model plays the same "
+    "episodes of its seed, from the same state and with the same draws, so two models are compared episode by episode "
+    "(control_episodes.csv): the difference is the mean of success A − success B over the paired episodes, its 95% interval "
+    "from a hierarchical bootstrap (10,000 resamples of the seeds, then of the episodes within each), and p the exact "
+    "within-episode permutation test (McNemar's exact test on the episodes only one of the two reached), adjusted by Holm "
+    "over these contrasts. The rank correlation's p is a permutation test over the configurations' orderings."
 )
 HEADLINE_NOTE = "Grey dots: single seeds. Bars: geometric mean and its 95% confidence interval. Dashed: copy-last (dotted: a second world's)."
 CLOSED_LOOP_NOTE = (
@@ -55,12 +48,28 @@ CLOSED_LOOP_NOTE = (
     "(prednet, afa, concat) is scored in both ways of feeding its predictions back: `lotter` (coxlab/prednet: x̂_{t−1} "
     "is treated as the actual x_t) and `zero_error` (x̂_t is, so the layer-0 error is zero); its `rollout/` metrics are "
     "the one its `eval.closed_loop` names. ConvLSTM has one closed loop (x̂_{t−1} stands in for its input x_{t−1}), "
-    "copy-last repeats the last true frame. Geometric mean and 95% CI over seeds."
+    "copy-last repeats the last true frame. Geometric mean and 95% CI over seeds; where some seed's error is exactly 0 (a "
+    "perfect prediction, which has no log), the arithmetic mean and its t interval cut at 0, marked ᵃ."
 )
 DEVIATIONS_NOTE = (
     "Where each model departs from its paper, and each world from the data it stands in for, as logged with every run "
     "(params `deviation.N`, `deviation.data.N`)."
 )
+
+
+def contrasts_note(ns) -> str:
+    """The contrasts' method in words, the exact test's floor written for the report's own n."""
+    floors = ", ".join(f"{2 / 2**n:.2g} at n = {n}" for n in sorted({int(n) for n in ns if n >= 2})) or "2/2^n at n seeds"
+    return (
+        "The runs of one seed share their data (every world draws it from `seed`), so each contrast A / B is scored seed by "
+        "seed: the ratio is the geometric mean of A's metric over B's on the same seed, with its 95% CI; p is the paired "
+        "t-test on the log-ratios, their spread taken as at least the float32 rounding of a logged error, so that a larger and "
+        "more consistent effect is never judged less significant, down to every seed the same. Beside it, the exact sign-flip "
+        f"(permutation) test of the same, whose smallest possible value is 2/2^n: {floors}. Holm p is the t-test's p "
+        "adjusted by Holm's step-down method over the family of contrasts of that metric. A verdict says lower or higher only "
+        "where Holm p < 0.05; `A lower` counts the seeds where A's error is below B's. Against copy-last, test/mse uses each "
+        "run's own `baseline/copylast_mse`; the other metrics use the copylast runs of the same seeds, where the sweep has them."
+    )
 
 
 def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, failed: pd.DataFrame) -> list[str]:
@@ -78,7 +87,10 @@ def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, f
         lines.append(f"Left out: {selection.evaluations} re-evaluations of trained models (`bench.evaluate`, tag `evaluates_run`): not seeds of their own")
     if selection.controls:
         lines.append(f"Control: {selection.controls} of the runs' models planned (`bench.control`, tag `controls_run`): `control/success` is the share of "
-                     "its episodes that reached the goal, beside random actions and the world's simulator as the model on the same episodes")
+                     "its episodes that reached the goal, beside random actions and the world's simulator as the model on the same episodes; "
+                     f"one plan, `{selection.plan}`")
+    if selection.other_plans:
+        lines.append(f"Left out: control runs of other plans ({'; '.join(selection.other_plans)}); `--plan K=V` shows those of another")
     lines.append(f"Code: {code_state(runs)[1]}")
     trained_runs = runs[trained(runs)]
     if len(trained_runs):

@@ -18,6 +18,11 @@ from scipy import stats
 
 CONFIDENCE = 0.95
 EXACT_SEEDS = 16  # up to this many seeds the sign-flip p enumerates all 2^n patterns
+EXACT_ORDERINGS = 8  # up to this many configurations a rank correlation's p enumerates all n! orderings
+# A logged error is a float32 (torch) value, known to 2^-24 of itself: the log of a ratio of two,
+# to 2^-23. Identical log-ratios are then resolved no finer than that.
+LOG_RESOLUTION = 2.0**-23
+BOOTSTRAP_RESAMPLES = 10_000  # an episode contrast's interval
 
 
 @dataclass(frozen=True)
@@ -81,49 +86,77 @@ def paired(a: pd.Series, b: pd.Series) -> Contrast:
         return Contrast(0, math.nan, math.nan, math.nan, math.nan, math.nan, 0)
     logs = np.log(both.a.to_numpy() / both.b.to_numpy())
     a_lower = int((both.a < both.b).sum())
-    mean, low, high, p, p_exact = mean_test(logs)
+    mean, low, high, p, p_exact = mean_test(logs, LOG_RESOLUTION)
     return Contrast(n, math.exp(mean), math.exp(low), math.exp(high), p, p_exact, a_lower)
 
 
-@dataclass(frozen=True)
-class Difference:
-    """A - B of a share (control/success: 0 and 1 are ordinary values, so no log ratio) over the
-    seeds both have: the mean paired difference with its 95% t interval, the paired t-test, the
-    exact sign-flip test, and the seeds on which A is higher. `holm` as for Contrast."""
+def mean_test(values: np.ndarray, resolution: float) -> tuple[float, float, float, float, float]:
+    """(mean, its 95% t interval low and high, the t-test's p, the exact sign-flip p) of per-seed
+    log-ratios, NaN below two seeds.
 
-    n: int
+    One rule, monotone: the t-test of the mean, with the spread of the values taken as at least what
+    their `resolution` lets one resolve (resolution / sqrt(6): two values each known to within half
+    a resolution step). An effect at least as large and at least as consistent is never judged less
+    significant, down to every seed the same, where the t-test alone has no spread and would print
+    p = 0: it gets the smallest p its resolution allows, not a p that jumps to the exact test's."""
+    mean = float(values.mean())
+    n = len(values)
+    if n < 2:
+        return mean, math.nan, math.nan, math.nan, math.nan
+    spread = max(float(values.std(ddof=1)), resolution / math.sqrt(6)) / math.sqrt(n)
+    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1)) * spread
+    p = float(2 * stats.t.sf(abs(mean) / spread, n - 1))
+    return mean, mean - half, mean + half, p, sign_flip(values)
+
+
+@dataclass(frozen=True)
+class EpisodeContrast:
+    """A - B of control success, episode by episode: every controlled model plays the same episodes
+    of its seed, from the same state and with the same draws, so two models' outcomes pair by
+    (seed, episode). `difference` is the mean of success_A - success_B over the paired episodes, with
+    its 95% interval from a hierarchical bootstrap (seeds resampled, then episodes within each);
+    `p` is the exact within-episode permutation test of the outcomes (swapping A's and B's outcome
+    in any episode: McNemar's exact test on the episodes only one of them solved, `a_only` and
+    `b_only`). `holm` as for Contrast."""
+
+    seeds: int
+    episodes: int
     difference: float
     low: float
     high: float
     p: float
-    p_exact: float
-    a_higher: int
+    a_only: int
+    b_only: int
     holm: float = math.nan
 
 
-def paired_difference(a: pd.Series, b: pd.Series) -> Difference:
-    """Difference of `a` over `b`, two Series of one share indexed by seed."""
-    both = pd.concat([a.rename("a"), b.rename("b")], axis=1).dropna()
-    n, gaps = len(both), (both.a - both.b).to_numpy()
-    if n == 0:
-        return Difference(0, math.nan, math.nan, math.nan, math.nan, math.nan, 0)
-    return Difference(n, *mean_test(gaps), int((gaps > 0).sum()))
+def episode_contrast(a: pd.DataFrame, b: pd.DataFrame, resamples: int = BOOTSTRAP_RESAMPLES) -> EpisodeContrast:
+    """EpisodeContrast of `a` over `b`: frames of seed, episode and success (one side's episodes that
+    the other lacks are left out)."""
+    both = a[["seed", "episode", "success"]].merge(b[["seed", "episode", "success"]], on=["seed", "episode"], suffixes=("_a", "_b"))
+    if both.empty:
+        return EpisodeContrast(0, 0, math.nan, math.nan, math.nan, math.nan, 0, 0)
+    gaps = both.success_a.astype(int) - both.success_b.astype(int)
+    a_only, b_only = int((gaps > 0).sum()), int((gaps < 0).sum())
+    p = float(stats.binomtest(a_only, a_only + b_only).pvalue) if a_only + b_only else 1.0
+    groups = [group.to_numpy() for _, group in gaps.groupby(both.seed)]
+    low, high = hierarchical_interval(groups, resamples)
+    return EpisodeContrast(len(groups), len(both), float(gaps.mean()), low, high, p, a_only, b_only)
 
 
-def mean_test(values: np.ndarray) -> tuple[float, float, float, float, float]:
-    """(mean, its 95% t interval low and high, the paired t-test's p, the exact sign-flip p) of
-    per-seed log-ratios or differences. Where every seed has the same value (to rounding: shares
-    are multiples of 1/episodes, so 0.9 - 0.8 and 0.8 - 0.7 differ in the 17th digit), the t-test
-    has no spread to test against and would print p = 0: the interval is that value and p is the
-    exact p, which is all that n seeds can show (0.25 at n = 3). NaN below two seeds."""
-    mean = float(values.mean())
-    if len(values) < 2:
-        return mean, math.nan, math.nan, math.nan, math.nan
-    exact = sign_flip(values)
-    if np.ptp(values) <= 1e-9 * max(1.0, float(np.abs(values).max())):
-        return mean, mean, mean, exact, exact
-    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values)))
-    return mean, mean - half, mean + half, float(stats.ttest_1samp(values, 0.0).pvalue), exact
+def hierarchical_interval(groups: list[np.ndarray], resamples: int) -> tuple[float, float]:
+    """The 95% percentile interval of the mean of `groups` (one array per seed) under a two-stage
+    bootstrap: seeds drawn with replacement, then each drawn seed's values with replacement (seeded).
+    Each resample's value is the mean of its seeds' means."""
+    rng = np.random.default_rng(0)
+    picks = rng.integers(len(groups), size=(resamples, len(groups)))
+    means = np.empty((resamples, len(groups)))
+    for index, values in enumerate(groups):
+        slots = picks == index
+        draws = rng.integers(len(values), size=(int(slots.sum()), len(values)))
+        means[slots] = values[draws].mean(axis=1)
+    totals = means.mean(axis=1)
+    return float(np.quantile(totals, (1 - CONFIDENCE) / 2)), float(np.quantile(totals, (1 + CONFIDENCE) / 2))
 
 
 def sign_flip(logs: np.ndarray) -> float:
@@ -148,17 +181,49 @@ def holm(pvalues) -> np.ndarray:
     return adjusted
 
 
+def improves(loss: float, best: float, min_delta: float) -> bool:
+    """Whether `loss` is at least `min_delta` of the best's size below the best so far: relative to
+    |best|, so that a negative loss (a plug-in model's NLL) must also go down to improve."""
+    return loss < best - min_delta * abs(best)
+
+
 def plateau_at(losses, patience: int, min_delta: float) -> int | None:
     """The index of the validation at which early stopping on these losses (in order) stops: the
-    patience-th validation in a row that is not at least `min_delta` (relative) below the best so
-    far. None if it never would. The same rule as bench.run.callbacks.PlateauStopping, for runs logged
-    before it existed."""
+    patience-th validation in a row that does not improve on the best so far. None if it never would.
+    The same rule as bench.run.callbacks.PlateauStopping, for runs logged before it existed."""
     best, waited = math.inf, 0
     for index, loss in enumerate(losses):
-        if loss < best * (1 - min_delta) or best == math.inf:
+        if best == math.inf or improves(loss, best, min_delta):
             best, waited = loss, 0
         else:
             waited += 1
             if waited >= patience:
                 return index
     return None
+
+
+def ended_on_plateau(losses, patience: int, min_delta: float) -> bool:
+    """Whether a run logged before early stopping existed ended on a plateau: its last `patience`
+    validations did not improve on the best before them. A run whose rule would have fired at some
+    validation but which then improved a lot (1.0, 0.995, ..., 0.991, then 0.5, 0.3) was still
+    learning when it ended: it ended on its budget."""
+    best, waited = math.inf, 0
+    for loss in losses:
+        if best == math.inf or improves(loss, best, min_delta):
+            best, waited = loss, 0
+        else:
+            waited += 1
+    return best != math.inf and waited >= patience
+
+
+def rank_correlation(x, y) -> tuple[float, float, str]:
+    """Spearman's rho of x and y across configurations, its two-sided permutation p, and how that p
+    was computed: exact, over all n! pairings, up to EXACT_ORDERINGS configurations (scipy's default
+    p is a t approximation, which with 6 tied configurations printed 0.021 for an exact 0.10);
+    100,000 random pairings (seeded) beyond."""
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    exact = len(x) <= EXACT_ORDERINGS
+    rho = lambda y: stats.spearmanr(x, y).statistic  # noqa: E731 (one sample reordered: n! pairings, not n!^2)
+    result = stats.permutation_test((y,), rho, permutation_type="pairings", n_resamples=np.inf if exact else 100_000, random_state=0)
+    how = f"exact over all {math.factorial(len(x)):,} orderings" if exact else "permutation test, 100,000 random orderings"
+    return float(rho(y)), float(result.pvalue), how

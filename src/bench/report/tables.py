@@ -28,16 +28,18 @@ def over_seeds(metric: str, values) -> Interval:
 
 def cell(metric: str, centre: Interval) -> str:
     """A configuration's value: the centre and its 95% CI as a range where the interval is not
-    symmetric (errors: geometric, or cut at 0), mean ± half-width otherwise (PSNR, SSIM)."""
+    symmetric (errors: geometric, or cut at 0), mean ± half-width otherwise (PSNR, SSIM). An error
+    that is 0 on some seed has no log scale: its arithmetic interval, cut at 0, is marked ᵃ."""
     if math.isnan(centre.centre):
         return "—"
     if metric == "params":
         return f"{centre.centre:,.0f}"
     if math.isnan(centre.low):
         return f"{centre.centre:.4g}"
-    if centre.geometric or not math.isclose(centre.centre - centre.low, centre.high - centre.centre):
+    arithmetic = "" if centre.geometric or metric in NOT_ERRORS else "ᵃ"  # an error with a 0 on some seed: no log scale
+    if centre.geometric or arithmetic or not math.isclose(centre.centre - centre.low, centre.high - centre.centre):
         # On the log scale, or cut at 0: not centre ± a half-width, whose low end would read below zero
-        return f"{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g})"
+        return f"{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g}){arithmetic}"
     return f"{centre.centre:.4g} ± {(centre.high - centre.low) / 2:.2g}"
 
 

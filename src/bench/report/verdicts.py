@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench.report.stats import Contrast, Difference, holm, paired, paired_difference, plateau_at
+from bench.report.stats import Contrast, EpisodeContrast, ended_on_plateau, episode_contrast, holm, paired, rank_correlation
 from bench.tracking.selection import column
 
 HEADLINE = "test/mse"
@@ -30,9 +30,10 @@ def trained(runs: pd.DataFrame) -> pd.Series:
 
 def stopping(runs: pd.DataFrame, histories: pd.DataFrame) -> pd.Series:
     """How each trained run ended: its `stopping_reason` tag, or for a run logged before the tag
-    existed, the early-stopping rule replayed on its val/loss curve with its own train.patience and
-    train.min_delta (else the defaults in conf/train/default.yaml), as 'plateau (judged)' or
-    'budget (judged)'. Empty for runs that trained nothing or did not finish."""
+    existed, judged from how its val/loss curve ended under the early-stopping rule with its own
+    train.patience and train.min_delta (else the defaults in conf/train/default.yaml): 'plateau
+    (judged)' where its last validations did not improve, else 'budget (judged)'. Empty for runs that
+    trained nothing or did not finish."""
     defaults = stopping_defaults()
     reasons = column(runs, "tags.stopping_reason").copy()
     for index in runs.index[trained(runs) & (reasons == "")]:
@@ -42,7 +43,7 @@ def stopping(runs: pd.DataFrame, histories: pd.DataFrame) -> pd.Series:
         patience = int(patience) if pd.notna(patience) else defaults[0]
         min_delta = float(min_delta) if pd.notna(min_delta) else defaults[1]
         losses = histories[(histories.run_id == run.run_id) & (histories.key == "val/loss")].sort_values("step").value
-        reasons[index] = ("plateau" if plateau_at(losses, patience, min_delta) is not None else "budget") + " (judged)"
+        reasons[index] = ("plateau" if ended_on_plateau(losses, patience, min_delta) else "budget") + " (judged)"
     return reasons.where(trained(runs), "")
 
 
@@ -139,7 +140,7 @@ def contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFr
             values_b = reference(finished, a, metric) if b == COPY_LAST else per_seed(finished[finished.configuration == b], metric)
             result = paired(values_a, values_b)
             if result.n:
-                scored.append((a, b, result, unpaired(values_a, values_b, positive=True)))
+                scored.append((a, b, result, unpaired(values_a, values_b)))
         for (a, b, result, left_out), adjusted in zip(scored, holm([result.p for _, _, result, _ in scored])):
             rows.append({"A": a, "B": b, "metric": metric, **vars(result), "holm": adjusted, "unpaired": left_out})
     return pd.DataFrame(rows, columns=["A", "B", "metric", *Contrast.__dataclass_fields__, "unpaired"])
@@ -157,11 +158,10 @@ def unscored(finished: pd.DataFrame, pairs: list[tuple[str, str]], table: pd.Dat
     return [f"Not scored on {', '.join(metrics)}, which no seed has on both sides: {', '.join(names)}." for metrics, names in missing.items()]
 
 
-def unpaired(a: pd.Series, b: pd.Series, positive: bool = False) -> str:
-    """The seeds that `a` or `b` has but that the contrast could not pair, e.g. "4": a seed that
-    failed on one side, or, for a log ratio (`positive`), an error of 0, which has no log."""
-    usable = (lambda values: values[values > 0]) if positive else (lambda values: values)  # noqa: E731
-    seeds = (set(a.index) | set(b.index)) - (set(usable(a).index) & set(usable(b).index))
+def unpaired(a: pd.Series, b: pd.Series) -> str:
+    """The seeds that `a` or `b` has but that the log-ratio contrast could not pair, e.g. "4": a seed
+    that failed on one side, or an error of 0, which has no log."""
+    seeds = (set(a.index) | set(b.index)) - (set(a[a > 0].index) & set(b[b > 0].index))
     return ", ".join(str(seed) for seed in sorted(seeds))
 
 
@@ -171,44 +171,58 @@ def seeds_text(row) -> str:
     return f" ({'seeds' if ',' in left_out else 'seed'} {left_out} unpaired)" if left_out else ""
 
 
-def success_contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]]) -> pd.DataFrame:
-    """One row per contrast of two controlled configurations: bench.report.stats.paired_difference of
-    control/success, Holm-adjusted over the pairs (copy-last has no control runs of its own here)."""
+def success_contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]], episodes: pd.DataFrame) -> pd.DataFrame:
+    """One row per contrast of two controlled configurations: bench.report.stats.episode_contrast of
+    their models' control outcomes, paired by seed and episode (`episodes`: control_episodes.csv),
+    Holm-adjusted over the pairs (copy-last has no control runs of its own here)."""
     scored = []
+    model = episodes[episodes.planner == "model"] if len(episodes) else episodes
     for a, b in pairs:
-        if b != COPY_LAST and f"metrics.{SUCCESS}" in finished:
-            values_a, values_b = per_seed(finished[finished.configuration == a], SUCCESS), per_seed(finished[finished.configuration == b], SUCCESS)
-            result = paired_difference(values_a, values_b)
-            scored += [(a, b, result, unpaired(values_a, values_b))] if result.n else []
-    rows = [{"A": a, "B": b, **vars(result), "holm": adjusted, "unpaired": left_out} for (a, b, result, left_out), adjusted in zip(scored, holm([r.p for _, _, r, _ in scored]))]
-    return pd.DataFrame(rows, columns=["A", "B", *Difference.__dataclass_fields__, "unpaired"])
+        if b != COPY_LAST and len(model):
+            result = episode_contrast(model[model.configuration == a], model[model.configuration == b])
+            scored += [(a, b, result)] if result.episodes else []
+    rows = [{"A": a, "B": b, **vars(result), "holm": adjusted} for (a, b, result), adjusted in zip(scored, holm([r.p for _, _, r in scored]))]
+    return pd.DataFrame(rows, columns=["A", "B", *EpisodeContrast.__dataclass_fields__])
 
 
 def success_lines(table: pd.DataFrame) -> list[str]:
     """One sentence per success contrast, from its table row alone."""
     lines = []
     for row in table.itertuples():
-        if math.isnan(row.holm):
-            verdict_text = f"cannot tell with {row.n} paired seed{'s' if row.n != 1 else ''}"
-        else:
-            verdict_text = f"**{row.A} {'higher' if row.difference > 0 else 'lower'}**" if row.holm < ALPHA else "no difference shown"
-        interval_text = "" if math.isnan(row.low) else f", 95% CI {row.low:+.2f} to {row.high:+.2f}"
-        test_text = "" if math.isnan(row.holm) else f", Holm p = {row.holm:.2g} (exact sign-flip p = {row.p_exact:.2g})"
-        lines.append(f"`{row.A}` / `{row.B}`: control/success {row.difference:+.2f}{interval_text}{test_text}, higher on {row.a_higher} of {row.n} seeds{seeds_text(row)}: {verdict_text}.")
+        verdict_text = f"**{row.A} {'higher' if row.difference > 0 else 'lower'}**" if row.holm < ALPHA else "no difference shown"
+        lines.append(
+            f"`{row.A}` / `{row.B}`: control/success {row.difference:+.3f} (95% CI {row.low:+.3f} to {row.high:+.3f}) over {row.episodes} paired "
+            f"episodes of {row.seeds} seed{'s' if row.seeds != 1 else ''}; {row.a_only} reached by A alone, {row.b_only} by B alone; "
+            f"Holm p = {row.holm:.2g}: {verdict_text}."
+        )
     return lines
+
+
+def blind_planners(episodes: pd.DataFrame) -> str | None:
+    """A line naming the configurations whose every planning step tied (their model ignores the
+    action: CEM scores every candidate the same and executes its first draw, which depends on the
+    episode alone), where there are several: their outcomes are one measurement, not several."""
+    model = episodes[episodes.planner == "model"] if len(episodes) else episodes
+    if model.empty or "tied_steps" not in model:
+        return None
+    totals = model.groupby("configuration")[["tied_steps", "steps"]].sum()
+    blind = [label for label, row in totals.iterrows() if row.steps > 0 and row.tied_steps == row.steps]
+    if len(blind) < 2:
+        return None
+    return (f"{', '.join(f'`{label}`' for label in blind)} tied every candidate at every planning step (their models ignore the action), so CEM "
+            "executed its first draw, the same for each of them in every episode: their control rows are one measurement, not several.")  # fmt: skip
 
 
 def rank_line(summary: pd.DataFrame) -> str | None:
     """Spearman's rank correlation across configurations between the headline error and
-    control/success (each configuration's centre over seeds), where at least 3 have both."""
-    from scipy.stats import spearmanr
-
+    control/success (each configuration's centre over seeds), where at least 3 have both, with its
+    permutation p (bench.report.stats.rank_correlation: exact over every ordering where they are few)."""
     both = summary[[f"{HEADLINE}_centre", f"{SUCCESS}_centre"]].dropna() if f"{SUCCESS}_centre" in summary else pd.DataFrame()
     if len(both) < 3:
         return None
-    rho, p = spearmanr(both.iloc[:, 0], both.iloc[:, 1])
+    rho, p, how = rank_correlation(both.iloc[:, 0], both.iloc[:, 1])
     return (f"Across the {len(both)} controlled configurations, Spearman's rank correlation between {HEADLINE} and {SUCCESS} is "
-            f"rho = {rho:.2f} (p = {p:.2g}; negative: a lower error goes with more goals reached).")  # fmt: skip
+            f"rho = {rho:.2f} (p = {p:.2g}, {how}; negative: a lower error goes with more goals reached).")  # fmt: skip
 
 
 def verdict(row) -> str:

@@ -59,7 +59,7 @@ class EpochLines(L.Callback):
 
 class PlateauStopping(EarlyStopping):
     """Lightning's EarlyStopping on val/loss with a relative `min_delta`: a validation improves only
-    if it is at least `min_delta` (e.g. 0.01 = 1%) below the best so far, whatever the loss's scale
+    if it is at least `min_delta` (e.g. 0.01 = 1%) of the best's size below the best so far, whatever the loss's scale
     (PredNet's error units and a ConvLSTM's pixel MSE differ by orders of magnitude). After
     `patience` validations in a row without one, training stops: the run reached a plateau.
     bench.report.stats.plateau_at replays the same rule on a logged val/loss curve."""
@@ -70,7 +70,7 @@ class PlateauStopping(EarlyStopping):
 
     def _evaluate_stopping_criteria(self, current):
         if torch.isfinite(self.best_score):  # Lightning's min mode improves when current - min_delta < best
-            self.min_delta = -self.relative_delta * float(self.best_score)
+            self.min_delta = -self.relative_delta * abs(float(self.best_score))  # a negative loss (an NLL) too: bench.report.stats.improves
         return super()._evaluate_stopping_criteria(current)
 
     @property

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import ast
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import pandas as pd
 
 REUSED_IN_TAG = "reused_in_sweeps"  # on a FINISHED run: the later sweeps that reused it (bench.run.job.reuse)
 CONTRASTS_TAG = "contrasts"  # on a sweep's parent run: its preset's report.contrasts, as JSON
+EPISODES_ARTIFACT = "control/episodes.csv"  # on a bench.control run: one row per episode and planner
 
 
 @dataclass
@@ -34,6 +35,8 @@ class Selection:
     contrasts: list[str] | None = None
     evaluations: int = 0
     controls: int = 0
+    plan: str = ""  # the plan of the control runs shown, as "plan.K=V, ..." (one plan per report)
+    other_plans: list[str] = field(default_factory=list)  # the plans of the control runs left out, with their counts
 
 
 def column(frame: pd.DataFrame, name: str) -> pd.Series:
@@ -72,7 +75,7 @@ def sweep_runs(client, experiment_ids: list[str], sweep_id: str) -> pd.DataFrame
     return pd.concat([own, reused], ignore_index=True).drop_duplicates("run_id") if len(reused) else own
 
 
-def select_runs(client, uri: str, target: str) -> Selection:
+def select_runs(client, uri: str, target: str, plan: list[str] | None = None) -> Selection:
     """Runs of sweep `target`, else of the latest sweep of preset `target`, else of experiment `target`."""
     experiments = {experiment.name: experiment.experiment_id for experiment in client.search_experiments()}
     if not experiments:
@@ -90,30 +93,54 @@ def select_runs(client, uri: str, target: str) -> Selection:
         return training_runs(Selection(
             name=target, uri=uri, runs=sweep, parent_id=parents.run_id.iloc[0] if len(parents) else None,
             command=column(parents, "tags.command").iloc[0] if len(parents) else None, contrasts=json.loads(declared) if declared else None,
-        ), search(client, list(experiments.values()), "tags.controls_run LIKE '%'"))  # fmt: skip
+        ), search(client, list(experiments.values()), "tags.controls_run LIKE '%'"), plan)  # fmt: skip
     if target in experiments:
         runs = search(client, [experiments[target]])
         declared = set(column(runs, "params.report.contrasts")) - {"", "None"}  # the config's key, logged with every run
         contrasts = list(ast.literal_eval(declared.pop())) if len(declared) == 1 else None
-        return training_runs(Selection(name=target, uri=uri, runs=runs, contrasts=contrasts), search(client, list(experiments.values()), "tags.controls_run LIKE '%'"))
+        return training_runs(Selection(name=target, uri=uri, runs=runs, contrasts=contrasts), search(client, list(experiments.values()), "tags.controls_run LIKE '%'"), plan)
     raise LookupError(f"{target!r} is no sweep id, preset with a sweep, or experiment at {uri} (experiments: {', '.join(experiments)})")
 
 
-def training_runs(selection: Selection, controls: pd.DataFrame) -> Selection:
+def plan_of(controls: pd.DataFrame) -> pd.Series:
+    """Each control run's plan in words, "plan.episodes=50, plan.horizon=5, ...": its plan.* params
+    but the cache's folder, which changes no result."""
+    keys = sorted(key for key in controls if key.startswith("params.plan.") and key != "params.plan.cache_dir")
+    return controls[keys].fillna("").apply(lambda row: ", ".join(f"{key.removeprefix('params.')}={value}" for key, value in row.items()), axis=1)
+
+
+def training_runs(selection: Selection, controls: pd.DataFrame, plan: list[str] | None = None) -> Selection:
     """Leave out the parent run, bench.evaluate's runs (tag `evaluates_run`: a trained model
-    evaluated again, not another seed) and bench.control's (tag `controls_run`), counting them;
-    each training run takes the `control/*` metrics of the latest FINISHED control run of it, and
-    that run's git_sha as `control_git_sha`."""
+    evaluated again, not another seed) and bench.control's (tag `controls_run`), counting them.
+
+    One plan per report: the control runs shown are of one plan, the one `plan` names (plan.K=V
+    settings it must have), else the one that planned with the most of these runs' models (the
+    newest of those on a tie), so that a tuning run on plan.split=val is never paired with runs on
+    the test split. Each training run takes the `control/*` metrics of its latest FINISHED control
+    run of that plan, its run id as `control_run_id` and its git_sha as `control_git_sha`; the other
+    plans are named in `other_plans`."""
     runs = selection.runs
     evaluation, control = column(runs, "tags.evaluates_run") != "", column(runs, "tags.controls_run") != ""
     selection.evaluations = int(evaluation.sum())
     runs = runs[(column(runs, "tags.sweep_parent") != "true") & ~evaluation & ~control].reset_index(drop=True)
-    if len(controls):
-        done = controls[controls.status == "FINISHED"].sort_values("start_time").drop_duplicates("tags.controls_run", keep="last")
-        done = done[done["tags.controls_run"].isin(runs.run_id)].set_index("tags.controls_run")
+    done = controls[(controls.status == "FINISHED") & controls["tags.controls_run"].isin(runs.run_id)] if len(controls) else controls
+    if len(done):
+        done = done.assign(plan=plan_of(done)).sort_values("start_time")
+        if plan:
+            wanted = done.plan.map(lambda words: set(plan) <= set(words.split(", ")))
+            if not wanted.any():
+                raise LookupError(f"no control run of these runs has the plan {', '.join(plan)} (their plans: {'; '.join(done.plan.unique())})")
+            chosen = done.plan[wanted].iloc[-1]
+        else:
+            covered = done.groupby("plan").agg(models=("tags.controls_run", "nunique"), newest=("start_time", "max"))
+            chosen = covered.sort_values(["models", "newest"]).index[-1]
+        others = done[done.plan != chosen]
+        selection.plan, selection.other_plans = chosen, [f"{count} of {words}" for words, count in others.plan.value_counts().items()]
+        done = done[done.plan == chosen].drop_duplicates("tags.controls_run", keep="last").set_index("tags.controls_run")
         selection.controls = len(done)
         for name in (name for name in done if name.startswith("metrics.control/")):
             runs[name] = runs.run_id.map(done[name])
+        runs["control_run_id"] = runs.run_id.map(done.run_id).fillna("")
         runs["control_git_sha"] = runs.run_id.map(column(done, "tags.git_sha")).fillna("")  # its code made those metrics
     selection.runs = runs
     return selection

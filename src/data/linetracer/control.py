@@ -42,9 +42,10 @@ class LineTracerSimulator(BulletSimulator):
         return max(position, float(heading) * TOLERANCE / YAW_TOLERANCE)
 
 
-def control_episode(settings: EpisodeSettings, seed: Sequence[int], context: int, horizon: int) -> ControlEpisode:
+def control_episode(settings: EpisodeSettings, seed: Sequence[int], context: int, horizon: int) -> ControlEpisode | None:
     """Episode `seed` (as run_episode starts it) driven to a step s drawn from its seed in
-    [context - 1, length - horizon), the simulator left at x_s."""
+    [context - 1, length - horizon), the simulator left at x_s; None where x_s is already within
+    TOLERANCE of the goal (the follower barely moved in `horizon` steps: success without acting)."""
     track_rng, noise_rng, _ = (np.random.default_rng(s) for s in np.random.SeedSequence(list(seed)).spawn(3))  # as run_episode
     track = Track.random(settings.tracks[track_rng.integers(len(settings.tracks))], track_rng)
     start = track_rng.integers(len(track.points))
@@ -65,4 +66,8 @@ def control_episode(settings: EpisodeSettings, seed: Sequence[int], context: int
         recording["actions"].append(driver(sim.sensors()))
         sim.step(recording["actions"][-1])
     window, past, goal = cut(sim.client, recording, found, context, horizon)
-    return ControlEpisode(LineTracerSimulator(sim, recording["poses"][found + horizon]), window, past, goal, TOLERANCE)
+    simulator = LineTracerSimulator(sim, recording["poses"][found + horizon])
+    if simulator.distance() <= TOLERANCE:
+        simulator.close()
+        return None
+    return ControlEpisode(simulator, window, past, goal, TOLERANCE)

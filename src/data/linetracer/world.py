@@ -6,7 +6,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 from data import SettingError
-from data.control import ActionSpace, ControlEpisode
+from data.control import ActionSpace, ControlEpisode, drawn
 from data.datamodule import split_seed
 from data.episodes import EpisodeDataModule
 from data.linetracer.control import control_episode
@@ -74,10 +74,11 @@ class LineTracerDataModule(EpisodeDataModule):
 
     def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> Iterator[ControlEpisode]:
         """`count` new episodes of the `split` part (seeded from that split's seed and `seed`), each at a
-        step of its own (data/linetracer/control.py)."""
+        step of its own (data/linetracer/control.py); one that starts within tolerance of its goal is
+        drawn again (it would count as a success without acting)."""
         settings = self.episode_settings()
-        for index in range(count):
-            yield control_episode(settings, (split_seed(self.seed, split), seed, index), context, horizon)
+        return drawn(count, lambda index: control_episode(settings, (split_seed(self.seed, split), seed, index), context, horizon),
+                     f"no episode that starts away from its goal within {horizon} steps: raise plan.horizon")  # fmt: skip
 
     def example_sequences(self) -> dict[str, dict]:
         """The paper's Fig. 9: test episode 0 at 0, 0.8, 1.6, 2.4 and 2.8 s (steps that the episode holds)."""

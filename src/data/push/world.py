@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from data import SettingError
-from data.control import ActionSpace, ControlEpisode
+from data.control import ActionSpace, ControlEpisode, drawn
 from data.datamodule import split_seed
 from data.episodes import EpisodeDataModule, positive_int
 from data.push.control import control_episode
@@ -95,15 +95,9 @@ class PushDataModule(EpisodeDataModule):
     def control_episodes(self, count: int, context: int, horizon: int, seed: int, split: str = "test") -> Iterator[ControlEpisode]:
         """`count` new episodes of the `split` part (seeded from that split's seed and `seed`), each
         at a push (data/push/control.py)."""
-        found, index = 0, 0
-        while found < count:
-            if index >= 20 * count:
-                raise SettingError(f"no push of an object within {horizon} steps in {index} episodes: lower plan.horizon or raise episode_length")
-            episode = control_episode(self.episode_settings(), (split_seed(self.seed, split), seed, index), context, horizon)
-            if episode:
-                found += 1
-                yield episode
-            index += 1
+        settings = self.episode_settings()
+        return drawn(count, lambda index: control_episode(settings, (split_seed(self.seed, split), seed, index), context, horizon),
+                     f"no push of an object within {horizon} steps: lower plan.horizon or raise episode_length")  # fmt: skip
 
     def contact_share(self, split: str = "train") -> float:
         """The share of frames x_t, t >= 1, that a push made."""
