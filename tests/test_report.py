@@ -354,6 +354,9 @@ def test_control_runs_are_columns_of_the_runs_they_control(tmp_path):
     episodes = pd.read_csv(folder / "control_episodes.csv")
     assert len(episodes) == 6 * 3 * 20 and set(episodes.planner) == {"model", "random", "oracle"} and tuning not in set(episodes.control_run_id)
     assert "Code: one clean commit, `abc123`, for all 6 runs and the 6 control runs of their models" in markdown
+    rebuilt = report.rebuild([str(folder)], None, tmp_path / "rebuilt")  # from its own files: the episodes too
+    for name in ("summary.csv", "control_contrasts.csv", "control_episodes.csv"):
+        assert (rebuilt / name).read_bytes() == (folder / name).read_bytes(), name
     tuned = report.write_report(uri, "c1", tmp_path / "tuned", plan=["split=val"])
     assert "one plan, `plan.episodes=20, plan.split=val`" in (tuned / "report.md").read_text() and "--plan plan.split=val" in (tuned / "report.md").read_text()
     assert list(pd.read_csv(tuned / "control_episodes.csv").control_run_id.unique()) == [tuning]
@@ -380,3 +383,51 @@ def test_a_contrast_pairs_the_settings_that_follow_its_key():
     diagonal = pd.DataFrame({"configuration": [asked[0], asked[3]]})  # the other two cells failed: precision only seems to follow num_gu
     pairs, unmatched = expand(["num_gu=1 / num_gu=2"], asked, diagonal)
     assert pairs == [] and unmatched == ["num_gu=1 / num_gu=2"]
+
+
+TABLES = ("results.csv", "summary.csv", "contrasts.csv", "control_contrasts.csv", "control_episodes.csv")
+
+
+def test_a_report_is_rebuilt_from_its_own_files(store, tmp_path):
+    """python -m bench.report --from DIR: the same tables, byte for byte, without the MLflow store
+    (the sweep: declared contrasts, a failed job, a run at its budget; plots and text again)."""
+    uri, _, _, store_path = store
+    first = report.write_report(uri, "s1", tmp_path / "from-mlflow")
+    assert report.main(["--from", str(first), "--out", str(tmp_path / "again")]) == 0
+    again = tmp_path / "again" / "s1"
+    for name in TABLES:
+        assert (first / name).is_file() == (again / name).is_file()
+        if (first / name).is_file():
+            assert (first / name).read_bytes() == (again / name).read_bytes(), name
+    assert (again / "learning.png").is_file() and f"Report: `python -m bench.report --from {first}`" in (again / "report.md").read_text()
+    assert (again / "runs.csv").read_bytes() == (first / "runs.csv").read_bytes()  # its own files, written again as read
+
+
+def test_parts_of_one_study_merge_and_parts_of_other_code_do_not(tmp_path, capsys):
+    """Two parts of one study (seeds 0-2 in one sweep, 3-4 in another, one code_version) merge into
+    the report of all five seeds; a part of other code is refused in one line."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.create_experiment("bench")
+    for sweep, seeds in (("p1", range(3)), ("p2", range(3, 5))):
+        parent = client.create_run(experiment_id, run_name=sweep, tags={"sweep_id": sweep, "sweep_parent": "true"}).info.run_id
+        for num_gu, mses in GU_MSE.items():
+            for seed in (seed for seed in seeds if seed < len(mses)):
+                tags = {"model": "afa", "data": "minimal", "seed": str(seed), "sweep_id": sweep, "mlflow.parentRunId": parent, "code_version": "c1", **CLEAN, **PLATEAU}
+                add_run(client, experiment_id, {"seed": seed, "model.num_gu": num_gu}, tags, mses[seed], copylast=COPY_LAST[seed])
+    parts = [report.write_report(uri, sweep, tmp_path / "parts") for sweep in ("p1", "p2")]
+    whole = report.write_report(uri, "bench", tmp_path / "whole")  # every run of the experiment, from MLflow
+    merged = report.rebuild([str(part) for part in parts], "bench", tmp_path / "merged")
+    for name in ("results.csv", "summary.csv", "contrasts.csv"):
+        assert (merged / name).read_bytes() == (whole / name).read_bytes(), name
+    assert list(pd.read_csv(merged / "summary.csv").n) == [5, 5, 4, 5]
+
+    other = client.search_runs([experiment_id], "tags.sweep_id = 'p2'")[0]
+    client.set_tag(other.info.run_id, "code_version", "c2")
+    report.write_report(uri, "p2", tmp_path / "parts")
+    capsys.readouterr()
+    assert report.main(["--from", *map(str, parts), "--out", str(tmp_path / "refused")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("error: --from: the parts ran different code (code_version") and "c1" in error and "c2" in error and "\n" not in error
+    assert report.main(["--from", str(tmp_path), "--out", str(tmp_path / "refused")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --from {tmp_path}: no runs.csv, curves.csv, selection.json there")

@@ -23,11 +23,12 @@ import argparse
 import os
 import re
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
 
-from bench.report import plots as report_plots
+from bench.report import files, plots as report_plots
 from bench.report.render import to_html, to_markdown
 from bench.report.sections import (
     CLOSED_LOOP_NOTE, CURVES_NOTE, DEVIATIONS_NOTE, HEADLINE_NOTE, LEARNING_NOTE, RESULTS_NOTE, SUCCESS_NOTE,
@@ -42,8 +43,9 @@ from bench.tracking.selection import EPISODES_ARTIFACT, Selection, column, label
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.report", description="Write the ablation report of a sweep from MLflow.")
-    parser.add_argument("target", help="sweep id, preset name (its latest sweep) or MLflow experiment name (all its runs)")
+    parser = argparse.ArgumentParser(prog="python -m bench.report", description="Write the ablation report of a sweep from MLflow, or again from a report's own files.")
+    parser.add_argument("target", nargs="?", help="sweep id, preset name (its latest sweep) or MLflow experiment name (all its runs); with --from, the merged report's name")
+    parser.add_argument("--from", dest="parts", nargs="+", metavar="DIR", help="rebuild from these reports' own files (runs.csv, curves.csv, ...) instead of MLflow; several: the parts of one study, merged")
     parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"), help="default: %(default)s")
     parser.add_argument("--out", default="reports", help="folder that gets the report's folder (default: %(default)s)")
     parser.add_argument("--require-clean", action="store_true", help="refuse unless every run comes from one commit with no uncommitted code or config (how the committed reports are made)")
@@ -51,12 +53,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--contrast", action="append", metavar="'A / B'", help="a contrast to score instead of the declared ones (repeatable; e.g. 'afa / prednet', '* / copy-last')")
     parser.add_argument("--plan", action="append", metavar="K=V", help="show the control runs of this plan (repeatable, e.g. split=val); default: the plan of most of the runs' control runs")
     args = parser.parse_args(argv)
-    database = args.tracking_uri.removeprefix("sqlite:///")
-    if args.tracking_uri.startswith("sqlite:///") and not Path(database).is_file():  # MLflow would create an empty one
-        print(f"error: --tracking-uri={args.tracking_uri}: no MLflow database at {Path(database).resolve()}", file=sys.stderr)
-        return 2
     try:
-        folder = write_report(args.tracking_uri, args.target, args.out, args.require_clean, args.require_converged, args.contrast, args.plan)
+        if args.parts:
+            if args.plan:
+                raise LookupError("--plan chooses among the control runs in MLflow: a report's own files hold one plan's (rebuild from MLflow to choose another)")
+            folder = rebuild(args.parts, args.target, args.out, args.require_clean, args.require_converged, args.contrast)
+        else:
+            if not args.target:
+                raise LookupError("name a sweep id, preset or experiment, or give --from DIR")
+            database = args.tracking_uri.removeprefix("sqlite:///")
+            if args.tracking_uri.startswith("sqlite:///") and not Path(database).is_file():  # MLflow would create an empty one
+                raise LookupError(f"--tracking-uri={args.tracking_uri}: no MLflow database at {Path(database).resolve()}")
+            folder = write_report(args.tracking_uri, args.target, args.out, args.require_clean, args.require_converged, args.contrast, args.plan)
     except LookupError as error:
         print(f"error: {error.args[0]}", file=sys.stderr)
         return 2
@@ -74,14 +82,39 @@ def write_report(
     chooses the control runs shown."""
     from mlflow.tracking import MlflowClient
 
+    from bench.config.identity import redact  # lazily: it imports lightning
+
     client = MlflowClient(tracking_uri=uri)
     plan = [spec if spec.startswith("plan.") else f"plan.{spec}" for spec in plan or []]
     selection = select_runs(client, uri, target, plan)
-    selection.contrasts = contrasts or selection.contrasts
+    selection.uri = portable(redact(uri))  # a report gets committed: no credentials, no machine's folders
+    histories = curves(client, selection.runs[selection.runs.status == "FINISHED"])
+    flags = "".join(f" --plan {spec}" for spec in plan)
+    folder = write(selection, histories, control_episodes(client, selection.runs), reports_dir, f"{target} --tracking-uri {selection.uri}", flags,
+                   require_clean, require_converged, contrasts)  # fmt: skip
+    if selection.parent_id:
+        client.log_artifacts(selection.parent_id, str(folder), artifact_path="report")
+    return folder
+
+
+def rebuild(parts: list[str], name: str | None, reports_dir: str | Path = "reports", require_clean: bool = False, require_converged: bool = False,
+            contrasts: list[str] | None = None) -> Path:  # fmt: skip
+    """The report of the reports in `parts` written again from their own files (report/files.py),
+    merged where there are several; returns its folder."""
+    selection, histories, episodes = files.load([Path(part) for part in parts], name)
+    source = f"{selection.name} --from {' '.join(parts)}" if name else f"--from {' '.join(parts)}"
+    return write(selection, histories, episodes, reports_dir, source, "", require_clean, require_converged, contrasts)
+
+
+def write(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame, reports_dir: str | Path, source: str, flags: str,
+          require_clean: bool, require_converged: bool, contrasts: list[str] | None) -> Path:  # fmt: skip
+    """The report's checks, then its folder reports_dir/NAME/: tables, plots, report.md and .html, and
+    the files it is computed from. `source` and `flags` make the command written in its header."""
+    target = selection.name
     clean, code = code_state(selection.runs)
     if require_clean and not clean:
         raise LookupError(f"{target}: not a reference report: {code}; rerun the runs from one clean commit (git stash or commit first), or leave out --require-clean")
-    histories = curves(client, selection.runs[selection.runs.status == "FINISHED"])
+    saved = selection.runs.copy()  # as read, before the report's own columns
     selection.runs["stopping"] = stopping(selection.runs, histories)
     unconverged = not_converged(selection.runs)
     if require_converged and len(unconverged):
@@ -89,20 +122,18 @@ def write_report(
             f"{target}: not a reference report: {len(unconverged)} trained runs ended still improving ({', '.join(unconverged)}); "
             "raise their budget (trainer.max_epochs) so that early stopping ends them, or leave out --require-converged"
         )
-    from bench.config.identity import redact  # lazily: it imports lightning
-
-    flags = (" --require-clean" if require_clean else "") + (" --require-converged" if require_converged else "")
-    flags += "".join(f" --contrast '{spec}'" for spec in contrasts or []) + "".join(f" --plan {spec}" for spec in plan)
-    selection.rebuilt_by = f"python -m bench.report {target} --tracking-uri {portable(redact(uri))}" + flags
+    selection.contrasts = contrasts or selection.contrasts
+    flags = (" --require-clean" if require_clean else "") + (" --require-converged" if require_converged else "") + flags
+    flags += "".join(f" --contrast '{spec}'" for spec in contrasts or [])
+    selection.rebuilt_by = f"python -m bench.report {source}" + flags
     folder = Path(reports_dir) / re.sub(r"[^\w.-]", "_", target)
     folder.mkdir(parents=True, exist_ok=True)
-    blocks, tables = build(selection, histories, control_episodes(client, selection.runs), folder)
+    blocks, tables = build(selection, histories, episodes, folder)
     for name, table in tables.items():
         table.to_csv(folder / f"{name}.csv", index=False)
+    files.save(folder, replace(selection, runs=saved), histories, selection.uri)
     (folder / "report.md").write_text(to_markdown(blocks))
     (folder / "report.html").write_text(to_html(blocks, folder, title=f"Report: {selection.name}"))
-    if selection.parent_id:
-        client.log_artifacts(selection.parent_id, str(folder), artifact_path="report")
     return folder
 
 

@@ -73,11 +73,9 @@ def contrasts_note(ns) -> str:
 
 
 def overview(selection: Selection, runs: pd.DataFrame, finished: pd.DataFrame, failed: pd.DataFrame) -> list[str]:
-    from bench.config.identity import redact  # lazily: it imports lightning
-
     lines = [f"Command: `{selection.command}`"] if selection.command else []
     lines += [f"Report: `{selection.rebuilt_by}`"] if selection.rebuilt_by else []
-    where = f"MLflow: `mlflow ui --backend-store-uri {portable(redact(selection.uri))}`"  # a report gets committed: no credentials
+    where = f"MLflow: `mlflow ui --backend-store-uri {selection.uri}`"  # made portable and without credentials by write_report
     lines.append(where + (f", parent run `{selection.parent_id}`" if selection.parent_id else ""))
     lines.append(f"Runs: {len(runs)} ({int((runs.status == 'FINISHED').sum())} finished, {len(failed)} failed or unfinished)")
     older = int(((runs.status == "FINISHED") & ~runs.counted).sum())

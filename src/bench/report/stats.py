@@ -44,7 +44,7 @@ class Interval:
 def interval(values, log_scale: bool = True, nonnegative: bool = True, at_most: float = math.inf) -> Interval:
     """The Interval of `values` over seeds: on the log scale if `log_scale` and all are positive;
     an arithmetic one is cut at `at_most` too (a share: 1)."""
-    values = pd.Series(values, dtype=float).dropna()
+    values = pd.Series(np.sort(pd.Series(values, dtype=float).dropna().to_numpy()))  # sorted: the same sums whatever the runs' order
     n = len(values)
     if n == 0:
         return Interval(math.nan, math.nan, math.nan, 0, False)
@@ -79,7 +79,7 @@ class Contrast:
 def paired(a: pd.Series, b: pd.Series) -> Contrast:
     """Contrast of `a` over `b`, two Series of one metric indexed by seed (pairs where both have a
     positive value; a seed that either lacks is left out)."""
-    both = pd.concat([a.rename("a"), b.rename("b")], axis=1).dropna()
+    both = pd.concat([a.rename("a"), b.rename("b")], axis=1).dropna().sort_index()  # by seed: the same sums whatever the runs' order
     both = both[(both.a > 0) & (both.b > 0)]
     n = len(both)
     if n == 0:

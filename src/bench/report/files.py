@@ -1,0 +1,72 @@
+"""What a report is computed from, kept beside it, so that `python -m bench.report --from DIR ...`
+rebuilds it without the MLflow store it came from, and merges the parts of one study run on
+several machines: the runs as the report read them (runs.csv: every param, tag and last metric
+value), their curves (curves.csv: per-step errors, closed loops, validation), the control
+episodes (control_episodes.csv, which the report writes as one of its tables) and what the report
+knew of its selection (selection.json: name, store, parent run, command, declared contrasts, plan).
+
+Values round-trip exactly: params and tags are read back as the strings MLflow holds, metrics as
+the floats written (shortest repr, which pandas parses back exactly)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+
+from bench.tracking.selection import Selection, column
+
+RUNS, CURVES, EPISODES, SELECTION = "runs.csv", "curves.csv", "control_episodes.csv", "selection.json"
+SAVED = ("name", "uri", "parent_id", "command", "contrasts", "evaluations", "controls", "plan", "other_plans")
+TEXT = ("run_id", "run_name", "status", "control_run_id", "control_git_sha")  # besides params.* and tags.*
+
+
+def save(folder: Path, selection: Selection, histories: pd.DataFrame, uri: str) -> None:
+    """runs.csv, curves.csv and selection.json of a report (its control_episodes.csv is a table of
+    its own); `uri` is the store as the report names it (portable, no credentials)."""
+    selection.runs.to_csv(folder / RUNS, index=False)
+    histories.to_csv(folder / CURVES, index=False)
+    saved = {key: getattr(selection, key) for key in SAVED} | {"uri": uri}
+    (folder / SELECTION).write_text(json.dumps(saved, indent=1) + "\n")
+
+
+def read_table(path: Path) -> pd.DataFrame:
+    """A saved table with params, tags and ids as strings (empty: missing) and the rest as numbers."""
+    header = pd.read_csv(path, nrows=0).columns
+    text = {name: str for name in header if name.startswith(("params.", "tags.")) or name in TEXT}
+    return pd.read_csv(path, dtype=text, keep_default_na=False, na_values={name: [""] for name in header})
+
+
+def load(folders: list[Path], name: str | None = None) -> tuple[Selection, pd.DataFrame, pd.DataFrame]:
+    """(selection, curves, control episodes) of the reports in `folders`, merged into one: the parts
+    of one study, each run counted once. Raises LookupError naming the fix where a folder holds no
+    report's inputs, or where the parts ran different code or declare different contrasts."""
+    parts = []
+    for folder in folders:
+        missing = [file for file in (RUNS, CURVES, SELECTION) if not (folder / file).is_file()]
+        if missing:
+            raise LookupError(f"--from {folder}: no {', '.join(missing)} there: give the folder of a report written with its inputs (by this version of bench.report)")
+        episodes = read_table(folder / EPISODES).drop(columns="configuration") if (folder / EPISODES).is_file() else pd.DataFrame()
+        parts.append((folder, json.loads((folder / SELECTION).read_text()), read_table(folder / RUNS), read_table(folder / CURVES), episodes))
+    versions = {str(folder): sorted(set(column(runs, "tags.code_version")) - {""}) for folder, _, runs, _, _ in parts}
+    if len(parts) > 1 and len({version for found in versions.values() for version in found}) > 1:
+        listed = "; ".join(f"{folder}: {', '.join(found) or 'none'}" for folder, found in versions.items())
+        raise LookupError(f"--from: the parts ran different code (code_version {listed}): merge only parts run from one commit")
+    declared = {json.dumps(meta["contrasts"]) for _, meta, _, _, _ in parts}
+    if len(declared) > 1:
+        raise LookupError(f"--from: the parts declare different contrasts ({' vs '.join(sorted(declared))}): name the ones to score with --contrast")
+    plans = {meta["plan"] for _, meta, *_ in parts} - {""}
+    if len(plans) > 1:
+        raise LookupError(f"--from: the parts show control runs of different plans ({' vs '.join(sorted(plans))}): write each part with the same --plan")
+    first = parts[0][1]
+    selection = Selection(
+        name=name or first["name"], uri=first["uri"] if len({meta["uri"] for _, meta, *_ in parts}) == 1 else "several stores",
+        runs=pd.concat([runs for _, _, runs, _, _ in parts], ignore_index=True).drop_duplicates("run_id"),
+        parent_id=first["parent_id"] if len(parts) == 1 else None, command="; ".join(dict.fromkeys(meta["command"] for _, meta, *_ in parts if meta["command"])) or None,
+        contrasts=first["contrasts"], evaluations=sum(meta["evaluations"] for _, meta, *_ in parts), controls=sum(meta["controls"] for _, meta, *_ in parts),
+        plan=first["plan"], other_plans=[plan for _, meta, *_ in parts for plan in meta["other_plans"]],
+    )  # fmt: skip
+    curves = pd.concat([curves for _, _, _, curves, _ in parts], ignore_index=True).drop_duplicates(["run_id", "key", "step"])
+    episodes = pd.concat([episodes for *_, episodes in parts], ignore_index=True) if any(len(e) for *_, e in parts) else pd.DataFrame()
+    return selection, curves, episodes
