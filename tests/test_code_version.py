@@ -1,6 +1,7 @@
 """Results are reused only when they are the same results: every training run is tagged with the
-content hash of the code that decides them (bench.tracking.provenance.code_version), and a rerun skips to or
-resumes only a run of the same code (reuse=same_code, the default).
+content hash of the code that decides them (bench.tracking.provenance.code_version: the modules the
+run imports, its model's and world's included, and the pinned dependencies), and a rerun skips to
+or resumes only a run of the same code (reuse=same_code, the default).
 
 The runs here start from a copy of this checkout (src/, conf/, pyproject.toml, constraints.txt) in a
 temporary folder, imported through PYTHONPATH, so that a test can change the code between two runs
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
+from omegaconf import OmegaConf
 
 from bench.tracking import provenance
 from conftest import QUICK
@@ -54,6 +56,11 @@ def bench(checkout: Path, args: list[str], cwd: Path) -> subprocess.CompletedPro
     return subprocess.run([sys.executable, "-m", "bench", *args, "threads=1"], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
 
 
+def version_of(checkout: Path, model: str) -> str:
+    """The code_version of a minimal-world run of models.`model` with `checkout`'s code."""
+    return provenance.hash_code(provenance.code_files((provenance.ENTRY, "data.minimal", f"models.{model}"), checkout / "src"))
+
+
 def job_runs(workdir: Path) -> list:
     """Every training run (no sweep parent), oldest first."""
     client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
@@ -62,26 +69,32 @@ def job_runs(workdir: Path) -> list:
     return [run for run in runs if run.data.tags.get("sweep_parent") != "true"]
 
 
-def test_code_version_is_a_hash_of_the_files_bytes(tmp_path):
-    """The real hash of a copied tree: a comment changes it, bytecode, editor files and an editable
-    install's egg-info do not, and it needs no git."""
+def test_code_version_is_a_hash_of_the_files_a_run_imports(tmp_path):
+    """The real hash of a copied tree, for an afa run on the minimal world: the modules it imports
+    (its model's, the world's, the harness's, lazy imports too), the world's assets and the pinned
+    dependencies; not another model, not the report, not conf/ (config_hash covers the config). A
+    comment in a module it imports changes it; bytecode, editor files and an editable install's
+    egg-info do not, and it needs no git."""
     checkout = copy_checkout(tmp_path / "checkout")
-    files = provenance.checkout_code_files(checkout)
-    assert {"pyproject.toml", "constraints.txt", "conf/config.yaml", "src/bench/run/app.py", "src/models/prednet.py", "src/data/assets/linetracer.urdf"} <= set(files)
+    modules = provenance.run_modules(OmegaConf.create({"model": {"_target_": "models.afa_prednet.AFAPredNet"}, "data": {"_target_": "data.minimal.MinimalDataModule"}}))
+    assert modules == (provenance.ENTRY, "data.minimal", "models.afa_prednet")
+    files = provenance.code_files(modules, checkout / "src")
+    assert {"pyproject.toml", "constraints.txt", "src/bench/run/app.py", "src/bench/run/metrics.py", "src/models/afa_prednet.py", "src/models/prednet.py",
+            "src/data/minimal.py", "src/data/assets/linetracer.urdf"} <= set(files)  # fmt: skip
+    assert not {"src/models/convlstm.py", "src/bench/report/build.py", "src/bench/sweep.py", "src/data/push/world.py"} & set(files)
+    assert not any(name.startswith("conf/") for name in files)
     before = provenance.hash_code(files)
-    assert len(before) == 12 and before == provenance.hash_code(provenance.checkout_code_files(checkout))
-    for junk in ("src/models/__pycache__/prednet.cpython-311.pyc", "src/models/.prednet.py.swp", "src/bench.egg-info/PKG-INFO", "conf/model/afa.yaml~"):
+    assert len(before) == 12 and before == provenance.hash_code(provenance.code_files(modules, checkout / "src"))
+    for junk in ("src/models/__pycache__/prednet.cpython-311.pyc", "src/models/.prednet.py.swp", "src/bench.egg-info/PKG-INFO", "src/data/assets/.floor.obj.swp"):
         (checkout / junk).parent.mkdir(parents=True, exist_ok=True)
         (checkout / junk).write_text("not code")
     (checkout / "README.md").write_text("not code either")
-    assert provenance.hash_code(provenance.checkout_code_files(checkout)) == before
-    change_code(checkout, "a comment")
-    after = provenance.hash_code(provenance.checkout_code_files(checkout))
-    assert after != before
     (checkout / "conf" / "model" / "afa.yaml").write_text((checkout / "conf" / "model" / "afa.yaml").read_text() + "# a comment\n")
-    assert provenance.hash_code(provenance.checkout_code_files(checkout)) not in (before, after)
+    assert provenance.hash_code(provenance.code_files(modules, checkout / "src")) == before
+    change_code(checkout, "a comment")
+    assert provenance.hash_code(provenance.code_files(modules, checkout / "src")) != before
     # the running code's version is its checkout's: the same function over this repository's files
-    assert provenance.code_files().keys() >= {"src/bench/tracking/store.py", "conf/config.yaml", "pyproject.toml"}
+    assert provenance.code_files().keys() >= {"src/bench/tracking/store.py", "pyproject.toml"}
 
 
 def test_an_installed_wheel_hashes_its_installed_files(tmp_path):
@@ -100,9 +113,8 @@ def test_an_installed_wheel_hashes_its_installed_files(tmp_path):
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), *map(str, wheels.glob("*.whl"))], check=True, timeout=300)
     probe = (
         "import bench.tracking.provenance as t, bench.config.paths as a; files = t.code_files(); "
-        "print(t.code_version(), a.config_dir().startswith(%r), sorted(files) == sorted(t.installed_code_files()), "
-        "('bench/conf/config.yaml' in files) == (t.Path(a.config_dir()) / 'config.yaml').is_file(), 'models/prednet.py' in files, "
-        "'data/assets/linetracer.urdf' in files, any('dist-info' in name or name.endswith('.pyc') for name in files))"
+        "print(t.code_version(), a.config_dir().startswith(%r), 'models/prednet.py' in files, 'bench/run/app.py' in files, "
+        "'pyproject.toml' in files, any('dist-info' in name or name.endswith('.pyc') for name in files))"
     ) % str(target)
     env = {**os.environ, "PYTHONPATH": str(target), "OMP_NUM_THREADS": "1"}
 
@@ -112,7 +124,7 @@ def test_an_installed_wheel_hashes_its_installed_files(tmp_path):
         return result.stdout.split()
 
     version, *checks = run()
-    assert checks == ["True", "True", "True", "True", "True", "False"] and version != provenance.UNKNOWN_CODE
+    assert checks == ["True", "True", "True", "False", "False"] and version != provenance.UNKNOWN_CODE
     with open(target / "models" / "prednet.py", "a") as handle:
         handle.write("# a comment\n")
     assert run()[0] != version
@@ -133,8 +145,8 @@ def test_a_code_change_retrains_a_sweep_as_new_runs(tmp_path):
     assert first.returncode == 0, first.stderr[-3000:]
     assert first.stdout.splitlines()[0].endswith(f"from {sha}")  # a new database: nothing counted
     old = job_runs(workdir)
-    old_version = provenance.hash_code(provenance.checkout_code_files(checkout))
-    assert len(old) == 2 and {run.data.tags["code_version"] for run in old} == {old_version}
+    old_versions = {version_of(checkout, model) for model in ("copylast", "prednet")}
+    assert len(old) == 2 and {run.data.tags["code_version"] for run in old} == old_versions and len(old_versions) == 2
 
     change_code(checkout, "a code change that changes no number")
     second = bench(checkout, sweep, workdir)
@@ -144,10 +156,10 @@ def test_a_code_change_retrains_a_sweep_as_new_runs(tmp_path):
     assert line.endswith(f"; 2 of 2 configurations retrained, their code changed (old runs from {sha[:7]})"), line
     retraining = [text for text in second.stdout.splitlines() if text.startswith("retraining: ")]
     assert len(retraining) == 2 and "skipped" not in second.stdout
-    assert all(f"from code {sha[:7]} (code_version {old_version})" in text for text in retraining), retraining
+    assert all(any(f"from code {sha[:7]} (code_version {old})" in text for old in old_versions) for text in retraining), retraining
     runs = job_runs(workdir)
-    new_version = provenance.hash_code(provenance.checkout_code_files(checkout))
-    assert len(runs) == 4 and new_version != old_version
+    new_versions = {version_of(checkout, model) for model in ("copylast", "prednet")}  # prednet.py: every run imports it
+    assert len(runs) == 4 and not new_versions & old_versions
     by_id = {run.info.run_id: run for run in runs}
     for before in old:  # untouched: status, end, tags, metrics
         after = by_id[before.info.run_id]
@@ -155,7 +167,7 @@ def test_a_code_change_retrains_a_sweep_as_new_runs(tmp_path):
             before.info.status, before.info.end_time, before.data.tags, before.data.metrics
         )  # fmt: skip
     new = [run for run in runs if run.info.run_id not in {before.info.run_id for before in old}]
-    assert {run.data.tags["code_version"] for run in new} == {new_version} and all(run.info.status == "FINISHED" for run in new)
+    assert {run.data.tags["code_version"] for run in new} == new_versions and all(run.info.status == "FINISHED" for run in new)
     assert sorted(run.data.tags["config_hash"] for run in new) == sorted(run.data.tags["config_hash"] for run in old)
 
     third = bench(checkout, sweep, workdir)  # the same (uncommitted) code: both reused
@@ -168,7 +180,7 @@ def test_a_code_change_retrains_a_sweep_as_new_runs(tmp_path):
     assert fourth.returncode == 0, fourth.stderr[-3000:]
     assert "configurations retrained" not in fourth.stdout.splitlines()[0] and "retraining:" not in fourth.stdout
     skipped = [text for text in fourth.stdout.splitlines() if text.startswith("skipped: config_hash")]
-    assert len(skipped) == 2 and all(f"of other code, accepted by reuse=any_code: it ran {sha[:7]}-dirty (code_version {new_version}), this is " in text for text in skipped), skipped
+    assert len(skipped) == 2 and all(any(f"of other code, accepted by reuse=any_code: it ran {sha[:7]}-dirty (code_version {new}), this is " in text for new in new_versions) for text in skipped), skipped
     assert len(job_runs(workdir)) == 4
 
 
@@ -196,7 +208,29 @@ def test_an_unfinished_run_of_other_code_is_not_resumed(tmp_path):
     runs = job_runs(workdir)
     assert len(runs) == 2 and runs[0].info.run_id == old.info.run_id and runs[0].info.status == "FAILED"
     new = runs[1]
-    assert new.info.status == "FINISHED" and new.data.tags["code_version"] == provenance.hash_code(provenance.checkout_code_files(checkout))
+    assert new.info.status == "FINISHED" and new.data.tags["code_version"] == version_of(checkout, "prednet")
     assert last.stat().st_mtime_ns != stale  # the folder now holds the new run's checkpoints
     steps = [point.step for point in client.get_metric_history(new.info.run_id, "train/loss")]
     assert steps and min(steps) == 0 and len(steps) == len(set(steps))  # trained from scratch, not on from a checkpoint
+
+
+def test_code_a_run_never_imports_retrains_nothing(tmp_path):
+    """A new model's file and an edit to the report leave a copy-last and an afa run reused (the same
+    sweep again skips both); an edit to the metrics, which every run imports, retrains both."""
+    checkout, workdir = copy_checkout(tmp_path / "checkout"), tmp_path / "work"
+    workdir.mkdir()
+    sweep = ["-m", "model=copylast,afa", "seed=0", *SWEEP_QUICK]
+    first = bench(checkout, sweep, workdir)
+    assert first.returncode == 0, first.stderr[-3000:]
+    (checkout / "src" / "models" / "nextframe.py").write_text('"""A new model."""\n')
+    with open(checkout / "src" / "bench" / "report" / "build.py", "a") as handle:
+        handle.write("# a better sentence in the report\n")
+    second = bench(checkout, sweep, workdir)
+    assert second.returncode == 0 and second.stdout.count("skipped: config_hash") == 2 and "retraining:" not in second.stdout, second.stdout[-3000:]
+    assert len(job_runs(workdir)) == 2
+    with open(checkout / "src" / "bench" / "run" / "metrics.py", "a") as handle:
+        handle.write("# an edit to the metrics\n")
+    third = bench(checkout, sweep, workdir)
+    assert third.returncode == 0 and third.stdout.count("retraining: ") == 2 and "skipped" not in third.stdout, third.stdout[-3000:]
+    assert third.stdout.splitlines()[0].endswith("2 of 2 configurations retrained, their code changed (old runs from an unknown commit)"), third.stdout.splitlines()[0]
+    assert len(job_runs(workdir)) == 4

@@ -1,10 +1,12 @@
-"""The floor plan (README, Layout): the import graph of src/ has no cycle, between modules or
-between the rooms of bench/, and no module or folder outgrows what a reader holds in their head."""
+"""The floor plan (README, Layout): the import graph of src/ (bench.tracking.imports, which
+code_version also reads) has no cycle, between modules or between the rooms of bench/, and no
+module or folder outgrows what a reader holds in their head."""
 
 from __future__ import annotations
 
-import ast
 from pathlib import Path
+
+from bench.tracking.imports import closure, import_graph
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 MAX_LINES = 330  # "a file past ~300 lines wants splitting along its seams"
@@ -14,34 +16,6 @@ ROOMS = [
     "bench.errors", "bench.quiet", "bench.config", "bench.tracking", "bench.run", "bench.report", "bench.sweep", "bench.evaluate",
     "bench.control", "bench.export", "bench.perf", "bench.__main__",
 ]  # fmt: skip
-
-
-def module_name(path: Path, src: Path) -> str:
-    parts = path.relative_to(src).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
-def imports(path: Path, name: str, modules: set[str]) -> set[str]:
-    """The project modules `path` imports anywhere in it, lazy imports inside functions included:
-    `import a.b` and `from a.b import c` name a.b, or a.b.c where c is a module itself. A relative
-    import is resolved against the module's package."""
-    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-    found = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.Import):
-            found |= {alias.name for alias in node.names}
-        elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
-                base = ".".join([*anchor, *([base] if base else [])])
-            found |= {f"{base}.{alias.name}" if f"{base}.{alias.name}" in modules else base for alias in node.names}
-    return {module for module in found if module in modules} - {name}
-
-
-def import_graph(src: Path = SRC) -> dict[str, set[str]]:
-    files = {module_name(path, src): path for path in src.rglob("*.py") if "__pycache__" not in path.parts}
-    return {name: imports(path, name, set(files)) for name, path in files.items()}
 
 
 def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -89,32 +63,33 @@ def test_the_graph_sees_a_cycle(tmp_path):
     graph = import_graph(tmp_path)
     assert graph["a.z"] == {"a.y"}
     assert cycles(graph) == [["a.x", "a.y"]]
+    assert closure(graph, ["a.z"]) == {"a.z", "a.y", "a.x", "a"}  # a lazy import, and the package above
 
 
 def test_no_import_cycle_between_modules():
-    assert cycles(import_graph()) == []
+    assert cycles(import_graph(SRC)) == []
 
 
 def test_no_import_cycle_between_rooms():
     rooms: dict[str, set[str]] = {}
-    for module, targets in import_graph().items():
+    for module, targets in import_graph(SRC).items():
         rooms.setdefault(room(module), set()).update(room(target) for target in targets)
     assert cycles({name: targets - {name} for name, targets in rooms.items()}) == []
 
 
 def test_each_room_imports_only_rooms_before_it():
     later = set()
-    for module, targets in import_graph().items():
+    for module, targets in import_graph(SRC).items():
         if module.startswith("bench.") and module != "bench":
             mine = ROOMS.index(room(module))
             later |= {(module, target) for target in targets if target.startswith("bench.") and ROOMS.index(room(target)) > mine}
     assert later == set()
-    assert {room(module) for module in import_graph() if module.startswith("bench.")} == set(ROOMS), "a new room gets its place in ROOMS and the README"
+    assert {room(module) for module in import_graph(SRC) if module.startswith("bench.")} == set(ROOMS), "a new room gets its place in ROOMS and the README"
 
 
 def test_models_and_worlds_stay_apart():
     """docs/contract.md's dependency rule: models and data never import bench, nor each other."""
-    for module, targets in import_graph().items():
+    for module, targets in import_graph(SRC).items():
         top = module.split(".")[0]
         if top in ("models", "data"):
             assert not {t for t in targets if t.split(".")[0] != top}, module

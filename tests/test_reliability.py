@@ -42,8 +42,10 @@ def test_finished_config_is_skipped_unless_forced(workdir):
 
 
 def test_same_seed_same_metrics(workdir):
+    """threads=1: the same count both times even beside other runs on the machine (bench.run.cores
+    would give a run beside another fewer threads, and sums in another order differ in the 9th digit)."""
     for _ in range(2):
-        result = run_cli(["model=afa", "force=true", *QUICK], workdir)
+        result = run_cli(["model=afa", "force=true", "threads=1", *QUICK], workdir)
         assert result.returncode == 0, result.stderr[-2000:]
     first, second = runs(workdir)
     for key in ("test/mse", "rollout/mse", "cf/mse"):

@@ -31,7 +31,7 @@ from bench.run.fitting import log_artifacts, print_results, test, tester
 from bench.run.metrics import Evaluation
 from bench.run.task import PredictionTask
 from bench.tracking import lineage
-from bench.tracking.provenance import source_tags
+from bench.tracking.provenance import run_modules, source_tags
 from bench.tracking.store import RetryingClient, log_config, log_results
 from bench.tracking.uris import check_uri, where_to_view
 
@@ -82,7 +82,7 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
 
     known = source.data.tags
     tags = {key: known[key] for key in ("model", "data") if key in known} | {"seed": str(cfg.data.get("seed", known.get("seed", "")))}
-    tags |= {"data_hash": datamodule.data_hash, **source_tags(), "evaluates_run": run_id, "evaluated_model": model_uri}
+    tags |= {"data_hash": datamodule.data_hash, **source_tags(("bench.evaluate", *run_modules(cfg)[1:])), "evaluates_run": run_id, "evaluated_model": model_uri}
     tags |= {"evaluate_overrides": " ".join(overrides)} if overrides else {}
     run_id_new = client.create_run(source.info.experiment_id, run_name=f"eval-{source.info.run_name}", tags=tags).info.run_id
     try:

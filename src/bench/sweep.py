@@ -39,7 +39,7 @@ from bench.errors import ConfigError
 from bench.report.build import write_report
 from bench.run.job import PARENT_RUN_ID, SWEEP_ID
 from bench.tracking import selection
-from bench.tracking.provenance import code_changed, code_version, source_tags
+from bench.tracking.provenance import code_changed, code_version, run_modules, source_tags
 from bench.tracking.store import RetryingClient, ensure_experiment, latest_run
 from bench.tracking.uris import check_uri, ui_url, where_to_view
 
@@ -90,7 +90,7 @@ def code_changes(config: DictConfig) -> str:
     """How many configurations of the multirun `config` will be retrained as new runs because the
     newest run of their config_hash ran other code (provenance.code_changed: it would have been
     reused or resumed otherwise), and which commits those runs came from; '' if none."""
-    version, jobs, stores, stale = code_version(), job_configs(config), {}, []
+    jobs, stores, stale = job_configs(config), {}, []
     for cfg in jobs:
         uri = cfg.tracking.uri
         if cfg.get("reuse") != "same_code" or (uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///") :].split("?")[0]).expanduser().exists()):
@@ -102,7 +102,7 @@ def code_changes(config: DictConfig) -> str:
         client, experiment_id = stores[uri, cfg.tracking.experiment]
         key = config_hash(cfg)
         run = latest_run(client, experiment_id, key) if experiment_id else None
-        if code_changed(run, cfg, Path(cfg.checkpoint_dir) / key / "last.ckpt", version):
+        if code_changed(run, cfg, Path(cfg.checkpoint_dir) / key / "last.ckpt", code_version(run_modules(cfg))):
             stale.append(run)
     if not stale:
         return ""

@@ -42,7 +42,7 @@ from bench.control.planner import CEM, frame_cost, model_costs, simulator_costs
 from bench.errors import ConfigError
 from bench.evaluate import load_logged, run_command
 from bench.run import figures, ranks
-from bench.tracking.provenance import source_tags
+from bench.tracking.provenance import run_modules, source_tags
 from bench.tracking.selection import EPISODES_ARTIFACT
 from bench.tracking.store import RetryingClient, ensure_experiment, latest_run, log_config, log_results
 from bench.tracking.uris import where_to_view
@@ -197,7 +197,7 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
 
     known = source.data.tags
     tags = {key: known[key] for key in ("model", "data", "seed") if key in known}
-    tags |= {**source_tags(), "controls_run": run_id, "evaluated_model": model_uri, "distance_unit": datamodule.distance_unit, "control_references": entry}
+    tags |= {**source_tags(("bench.control.loop", *run_modules(cfg)[1:])), "controls_run": run_id, "evaluated_model": model_uri, "distance_unit": datamodule.distance_unit, "control_references": entry}
     new_id = client.create_run(source.info.experiment_id, run_name=f"control-{source.info.run_name}", tags=tags).info.run_id
     try:
         log_config(client, new_id, OmegaConf.merge(cfg, {"plan": plan}))

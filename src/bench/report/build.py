@@ -8,7 +8,9 @@ logged as artifacts (`report/`) of the sweep's parent run. A sweep writes its re
 
 NAME is a sweep id (printed when the sweep starts), a preset name (its latest sweep) or an MLflow
 experiment name (all runs in it). Everything comes from MLflow: the runs' params, tags and last
-metric values, and `get_metric_history` for the curves; never from a training's memory.
+metric values, `get_metric_history` for the curves and the control runs' episodes; never from a
+training's memory. The report keeps those inputs beside it (report/files.py), and `--from DIR ...`
+writes it again from them alone, merging the parts of one study.
 
 The verdicts are contrasts paired by seed (report/verdicts.py, report/stats.py): those the preset declares under
 `report.contrasts` (recorded on the sweep's parent run), else every configuration against

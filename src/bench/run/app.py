@@ -28,7 +28,7 @@ from bench.run.cores import SharedCores
 from bench.run.fitting import fit, fit_and_evaluate, print_results
 from bench.run.metrics import Evaluation
 from bench.run.task import PredictionTask
-from bench.tracking.provenance import code_changed, code_of, same_code, source_tags
+from bench.tracking.provenance import code_changed, code_of, run_modules, same_code, source_tags
 from bench.tracking.store import RetryingClient, ensure_experiment, latest_run, log_config
 from bench.tracking.uris import check_uri, where_to_view
 from models.prednet import CLOSED_LOOP_MODES
@@ -40,7 +40,7 @@ def run_tags(cfg: DictConfig) -> dict[str, str]:
     """The tags of a run that need no data: what it is, which code, and its sweep (bench.run.job)."""
     tags = {"model": job.choice("model"), "data": job.choice("data"), "seed": str(cfg.seed), "config_hash": config_hash(cfg)}
     tags |= {"seeded_params": ",".join(seeded)} if (seeded := seeded_params(cfg)) else {}
-    return tags | source_tags() | job.job_tags()
+    return tags | source_tags(run_modules(cfg)) | job.job_tags()
 
 
 def run_name(tags: dict[str, str]) -> str:
