@@ -289,3 +289,28 @@ def test_a_bug_on_the_command_line_shows_its_traceback(workdir):
     assert result.stderr.strip().splitlines()[-1].startswith("Set the environment variable HYDRA_FULL_ERROR=1")
     assert "ValueError: invalid literal for int() with base 10: 'not a number'" in result.stderr
     assert "error: model." not in result.stderr and not (workdir / "mlflow.db").exists()
+
+
+@pytest.mark.parametrize(
+    ("flags", "precision", "said"),
+    [("fpu sse2 avx2 fma", "bf16-mixed", True), ("avx2 avx512f avx512_bf16", "bf16-mixed", False), ("avx2 amx_bf16 amx_tile", "bf16-mixed", False),
+     ("fpu sse2 avx2 fma", "32-true", False)],  # fmt: skip
+)
+def test_bf16_on_a_cpu_without_it_is_said_in_one_line(make_cfg, monkeypatch, caplog, flags, precision, said):
+    """trainer.precision=bf16-mixed on a CPU with neither AMX nor AVX512-BF16 (faked here: the flags
+    /proc/cpuinfo would show) runs emulated and slower than fp32, which the run says when it starts;
+    on a CPU with either, and in fp32, it says nothing."""
+    from bench.config import trainer_args
+
+    monkeypatch.setattr(trainer_args, "cpuinfo", lambda field: {"flags": flags, "model name": "AMD EPYC 7B13 64-Core Processor"}[field])
+    cfg = make_cfg([f"trainer.precision={precision}", "data.num_sequences={train: 64, val: 32, test: 32}"])
+    with caplog.at_level("WARNING", logger="bench"):
+        prepare(cfg)
+    lines = [record.getMessage() for record in caplog.records if "bf16" in record.getMessage()]
+    if said:
+        assert lines == [
+            "trainer.precision=bf16-mixed on AMD EPYC 7B13 64-Core Processor, which has no native bf16 (no AMX, no AVX512-BF16): oneDNN emulates "
+            "it in fp32, so it only adds conversions (about 6x slower for the default afa run on an AVX2 AMD EPYC); use trainer.precision=32-true"
+        ]
+    else:
+        assert lines == []

@@ -12,7 +12,7 @@ import pytest
 
 from bench.run.app import prepare
 from bench.perf.cli import main, parse
-from bench.perf.render import TARGETS
+from bench.perf.render import TARGETS, markdown
 from bench.perf.workloads import SIZES, Peak, build, size_config
 
 
@@ -50,6 +50,9 @@ def test_quick_benchmark_writes_valid_json(tmp_path):
 
     text = (tmp_path / "perf.md").read_text()
     assert "## Training step" in text and "bf16-mixed against 32-true" in text and "## Targets" in text
+    assert ("bf16 (emulated) s/step" in text) == (not meta["bf16"]["native"])  # this CPU's own
+    emulated = markdown({**report, "meta": {**meta, "bf16": {"native": False, "flags": []}}})  # as on a CPU without AMX or AVX512-BF16
+    assert "| fp32 s/step | bf16 (emulated) s/step |" in emulated and "this CPU has no native bf16" in emulated
     assert "Training step" in result.stdout  # the table is printed too
 
 

@@ -59,3 +59,18 @@ def test_copy_last_has_nothing_to_stop(workdir):
 def test_bad_stopping_settings_are_refused_before_anything_runs(make_cfg, override, message):
     with pytest.raises(ConfigError, match=re.escape(message)):
         prepare(make_cfg([override]))
+
+
+def test_epoch_lines_of_a_run_resumed_mid_epoch(caplog):
+    """A run resumed from a checkpoint saved mid-epoch (a killed DDP launch's rank 0) starts training
+    with no epoch start: its first epoch line still comes (it raised AttributeError '_start')."""
+    from types import SimpleNamespace
+
+    from bench.run.callbacks import EpochLines
+
+    trainer = SimpleNamespace(is_global_zero=True, progress_bar_metrics={"train/loss": 0.5}, max_epochs=8, current_epoch=2, global_step=70, estimated_stepping_batches=256)
+    lines = EpochLines()
+    lines.on_train_start(trainer, None)
+    with caplog.at_level("INFO", logger="bench"):
+        lines.on_train_epoch_end(trainer, None)
+    assert [record.getMessage().split("  (")[0] for record in caplog.records] == ["epoch 3/8  step 70/256  train/loss 0.5"]

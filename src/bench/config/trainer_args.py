@@ -99,6 +99,39 @@ def describe(hint) -> str:
     return {type(None): "null", bool: "true or false", int: "a whole number", float: "a number", str: "a string", pathlib.Path: "a path"}.get(hint, "")
 
 
+def cpuinfo(field: str) -> str:
+    """The first `field` line of /proc/cpuinfo ("model name", "flags"), or "" where there is none."""
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(field):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+def bf16_support() -> dict:
+    """Whether this CPU computes bf16 natively: AMX (amx_bf16) or AVX512-BF16 (avx512_bf16).
+    Without either, oneDNN emulates bf16 in fp32 and bf16-mixed only adds conversions."""
+    flags = sorted(set(cpuinfo("flags").split()) & {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f"})
+    return {"native": bool({"amx_bf16", "avx512_bf16"} & set(flags)), "flags": flags}
+
+def precision_note(node: DictConfig) -> str | None:
+    """One line for a bf16 precision on a CPU that has no bf16 arithmetic (no AMX, no AVX512-BF16):
+    oneDNN then emulates it in fp32 and the run only adds conversions (the default afa run took
+    105 s an epoch in bf16-mixed against 17 s in fp32 on an AVX2 AMD EPYC). None where the run is on
+    a GPU, in another precision, or on a CPU with native bf16."""
+    precision, accelerator = str(node.get("precision")), str(node.get("accelerator"))
+    if not precision.startswith("bf16") or accelerator not in ("cpu", "auto") or (accelerator == "auto" and torch.cuda.is_available()):
+        return None
+    support = bf16_support()
+    if support["native"]:
+        return None
+    cpu = cpuinfo("model name") or "this CPU"
+    return (f"trainer.precision={precision} on {cpu}, which has no native bf16 (no AMX, no AVX512-BF16): oneDNN emulates it in fp32, "
+            "so it only adds conversions (about 6x slower for the default afa run on an AVX2 AMD EPYC); use trainer.precision=32-true")
+
+
 def check(node: DictConfig) -> None:
     """Each trainer.* value against Lightning's signature, then Lightning's own checks (a Trainer built
     and dropped, 0.03 s), each failure a one-line ConfigError naming the key, the value and the fix.

@@ -16,7 +16,8 @@ import bench.perf
 from bench.perf import harness, port, sections
 from bench.perf.children import child_step
 from bench.perf.render import evaluate_targets, markdown
-from bench.perf.workloads import DEFAULT_MODELS, MODELS, PRECISIONS, SIZES, bf16_support, cpuinfo, load, log
+from bench.config.trainer_args import bf16_support, cpuinfo
+from bench.perf.workloads import DEFAULT_MODELS, MODELS, PRECISIONS, SIZES, load, log
 
 RUNNERS = {  # in this order: memory reuses the steps' subprocess rows
     "port": port.section_port, "steps": sections.section_steps, "num_gu": sections.section_num_gu, "seq_len": sections.section_seq_len,

@@ -129,8 +129,11 @@ def steps_table(report: dict) -> list[str]:
     by_key = {(r["model"], r["size"], r["precision"]): r for r in rows}
     pairs = [(key[:2], r, by_key[(*key[:2], "bf16-mixed")]) for key, r in by_key.items() if key[2] == "32-true" and (*key[:2], "bf16-mixed") in by_key]
     if pairs:
-        lines += ["", "bf16-mixed against 32-true, side by side (a speed-up below 1 is what bf16 costs):", "",
-                  "| model | size | fp32 s/step | bf16 s/step | speed-up |", "| --- | --- | ---: | ---: | ---: |"]  # fmt: skip
+        emulated = not report["meta"]["bf16"]["native"]  # no AMX, no AVX512-BF16: oneDNN emulates it
+        bf16 = "bf16 (emulated) s/step" if emulated else "bf16 s/step"
+        lines += ["", "bf16-mixed against 32-true, side by side (a speed-up below 1 is what bf16 costs"
+                  + ("; this CPU has no native bf16, so the bf16 column is fp32 arithmetic plus conversions" if emulated else "") + "):", "",
+                  f"| model | size | fp32 s/step | {bf16} | speed-up |", "| --- | --- | ---: | ---: | ---: |"]  # fmt: skip
         for (model, size), fp32, bf16 in pairs:
             lines.append(f"| {model} | {size} | {fp32['step_s']:.4g} | {bf16['step_s']:.4g} | {fp32['step_s'] / bf16['step_s']:.2f}x |")
     return lines + [""]

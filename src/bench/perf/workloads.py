@@ -10,7 +10,6 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -210,19 +209,3 @@ class Peak:
 PEAK_DTYPE = {"32-true": "float32", "bf16-mixed": "bfloat16"}  # what a precision's convolutions run in
 
 
-def cpuinfo(field: str) -> str:
-    """The first `field` line of /proc/cpuinfo ("model name", "flags"), or "" where there is none."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(field):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return ""
-
-
-def bf16_support() -> dict:
-    """Whether this CPU computes bf16 natively: AMX (amx_bf16) or AVX512-BF16 (avx512_bf16).
-    Without either, oneDNN emulates bf16 in fp32 and bf16-mixed only adds conversions."""
-    flags = sorted(set(cpuinfo("flags").split()) & {"amx_bf16", "amx_tile", "avx512_bf16", "avx512f"})
-    return {"native": bool({"amx_bf16", "avx512_bf16"} & set(flags)), "flags": flags}

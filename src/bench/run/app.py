@@ -57,6 +57,8 @@ def prepare(cfg: DictConfig):
     from its cache), and MLflow is not touched at all."""
     check_uri(cfg.tracking.uri)
     trainer_args.check(cfg.trainer)
+    if note := trainer_args.precision_note(cfg.trainer):
+        log.warning(note)
     if cfg.eval.closed_loop not in CLOSED_LOOP_MODES:  # before the model, which would name its copy model.closed_loop
         raise ConfigError(f"eval.closed_loop={cfg.eval.closed_loop!r} is unknown: use one of {', '.join(CLOSED_LOOP_MODES)}")
     datamodule = build("data", cfg.data)

@@ -45,6 +45,9 @@ class EpochLines(L.Callback):
     """One log line per epoch with the figures the progress bar shows, for logs without a terminal
     (a sweep job's log, CI), where the bar would write a carriage-return update per batch."""
 
+    def on_train_start(self, trainer, module):  # a run resumed from a mid-epoch checkpoint starts no epoch first
+        self._start = time.perf_counter()
+
     def on_train_epoch_start(self, trainer, module):
         self._start = time.perf_counter()
 
