@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -141,15 +142,81 @@ def test_the_decoded_frames_are_cached_and_a_changed_dataset_misses(tmp_path, mo
         LeRobotDataModule(str(root), **settings).setup()
 
 
-def test_actions_are_normalised_by_the_dataset_stats(tmp_path):
+def test_actions_are_normalised_by_the_training_episodes(tmp_path):
+    """(a - mean) / std with the training episodes' mean and std, not meta/stats.json's, which count
+    the test split too: scaling the test episodes' actions changes no training window."""
     root = synthetic(tmp_path / "ds")
-    data = LeRobotDataModule(str(root), height=4, width=4, seq_len=3, stride=1, batch_size=1, cache_dir=str(tmp_path / "cache"))
+    settings = dict(height=4, width=4, seq_len=3, stride=1, batch_size=1)
+    data = LeRobotDataModule(str(root), **settings, cache_dir=str(tmp_path / "cache"))
     data.setup()
-    stats = json.loads((root / "meta" / "stats.json").read_text())["action"]
-    raw = LeRobotDataModule(str(root), height=4, width=4, seq_len=3, stride=1, batch_size=1, action_norm="none", cache_dir=str(tmp_path / "cache"))
+    raw = LeRobotDataModule(str(root), **settings, action_norm="none", cache_dir=str(tmp_path / "cache"))
     raw.setup()
-    std = torch.tensor(stats["std"]).where(torch.tensor(stats["std"]) > 0, torch.tensor(1.0))
-    assert torch.allclose(data.splits["train"]["actions"], (raw.splits["train"]["actions"] - torch.tensor(stats["mean"])) / std)
+    decoded = raw._decode()
+    train = decoded["actions"][torch.isin(decoded["episode_index"], torch.tensor(data.split_episodes["train"]))]
+    std = train.std(0).where(train.std(0) > 0, torch.tensor(1.0))
+    assert torch.allclose(data.splits["train"]["actions"], (raw.splits["train"]["actions"] - train.mean(0)) / std)
+    stats = json.loads((root / "meta" / "stats.json").read_text())["action"]
+    assert not torch.allclose(train.mean(0), torch.tensor(stats["mean"]))  # the whole dataset's differ
+    path = next((root / "data").rglob("*.parquet"))  # the test episodes' actions recorded 100 times larger
+    table = pq.read_table(path).to_pandas()
+    test = table.episode_index.isin(data.split_episodes["test"])
+    table.loc[test, "action"] = table.loc[test, "action"].map(lambda action: action * 100)
+    pq.write_table(pa.Table.from_pandas(table, preserve_index=False), path)
+    again = LeRobotDataModule(str(root), **settings, cache_dir=str(tmp_path / "cache"))
+    again.setup()
+    assert again.split_episodes == data.split_episodes and torch.equal(again.splits["train"]["actions"], data.splits["train"]["actions"])
+    assert not torch.equal(again.splits["test"]["actions"], data.splits["test"]["actions"])
+
+
+def broken(root: Path, how: str) -> None:
+    """Break a synthetic recording as a user's can be broken."""
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    if how == "malformed":
+        info_path.write_text(info_path.read_text()[:-40])
+    elif how in ("features", "fps"):
+        info_path.write_text(json.dumps({key: value for key, value in info.items() if key != how}))
+    elif how in ("missing", "truncated"):
+        video = next((root / "videos").rglob("*.mp4"))
+        video.unlink() if how == "missing" else video.write_bytes(video.read_bytes()[:1000])
+    elif how in ("gap", "length"):
+        path = next((root / "data").rglob("*.parquet"))
+        table = pq.read_table(path).to_pandas()
+        if how == "gap":  # episode 2 loses its frame 3: its rows read 0, 1, 2, 4, ...
+            table = table[~((table.episode_index == 2) & (table.frame_index == 3))]
+            pq.write_table(pa.Table.from_pandas(table, preserve_index=False), path)
+            meta = next((root / "meta" / "episodes").glob("*/*.parquet"))
+            episodes = pq.read_table(meta).to_pandas()
+            episodes.loc[episodes.episode_index == 2, "length"] -= 1  # meta agrees with the rows' count: only the gap is wrong
+            pq.write_table(pa.Table.from_pandas(episodes, preserve_index=False), meta)
+        else:
+            meta = next((root / "meta" / "episodes").glob("*/*.parquet"))
+            episodes = pq.read_table(meta).to_pandas()
+            episodes.loc[episodes.episode_index == 1, "length"] += 1
+            pq.write_table(pa.Table.from_pandas(episodes, preserve_index=False), meta)
+
+
+BROKEN = [
+    ("malformed", "data.root='{root}': meta/info.json is not valid JSON ("),
+    ("features", "data.root='{root}': meta/info.json has no valid 'features' (the features' names, dtypes and shapes): it is not a LeRobotDataset v3.0's info; re-export the dataset"),
+    ("fps", "data.root='{root}': meta/info.json has no valid 'fps' (the frames per second): it is not a LeRobotDataset v3.0's info; re-export the dataset"),
+    ("missing", "data.camera='observation.images.top': its video {root}/videos/observation.images.top/chunk-000/file-000.mp4 is missing (meta/episodes names it): restore it or re-export the dataset"),
+    ("truncated", "data.camera='observation.images.top': its video {root}/videos/observation.images.top/chunk-000/file-000.mp4 cannot be decoded (InvalidDataError: Invalid data found when processing input): it is truncated or corrupt; re-encode or re-export it"),
+    ("gap", "data.root='{root}': episode 2's frame_index goes from 2 to 4 (a gap, which windows would span as if its frames were contiguous): repair the recording or remove the episode"),
+    ("length", "data.root='{root}': episode 1 has 6 data rows but meta/episodes says length 7: repair the recording or re-export it"),
+]
+
+
+@pytest.mark.parametrize("how, message", BROKEN, ids=[how for how, _ in BROKEN])
+def test_a_broken_recording_is_refused_in_one_line(workdir, make_cfg, how, message):
+    """Each broken file ends in one line naming it and the fix (a stack trace before), and nothing
+    is cached: the same settings on the repaired recording decode it."""
+    root = synthetic(workdir / "ds")
+    broken(root, how)
+    with pytest.raises(ConfigError) as error:
+        prepare(make_cfg(["data=lerobot", "model.height=4", f"data.root={root}", "data.seq_len=5", "eval.horizon=3", "data.batch_size=1", f"data.cache_dir={workdir / 'cache'}"]))
+    assert str(error.value).startswith(message.format(root=root)) and "\n" not in str(error.value), str(error.value)
+    assert not list((workdir / "cache").glob("lerobot-*.pt"))
 
 
 @pytest.fixture

@@ -73,21 +73,54 @@ def open_recording(root: str | os.PathLike) -> Recording:
     info_path = folder / "meta" / "info.json"
     if not info_path.is_file():
         raise SettingError(f"root={str(root)!r} is not a LeRobotDataset: it has no meta/info.json (give the dataset's own folder)")
-    info = json.loads(info_path.read_text())
+    info = read_json(info_path, root)
     version = str(info.get("codebase_version", "?"))
     if not version.startswith("v3."):
         raise SettingError(
             f"root={str(root)!r} is a LeRobotDataset {version}, not v3.x: convert it with lerobot's "
             f"convert_dataset_v21_to_v30 script first"
         )
+    for key, kind, what in (("features", dict, "the features' names, dtypes and shapes"), ("fps", (int, float), "the frames per second")):
+        if not isinstance(info.get(key), kind) or (key == "fps" and not info[key] > 0):
+            raise SettingError(f"root={str(root)!r}: meta/info.json has no valid {key!r} ({what}): it is not a LeRobotDataset v3.0's info; re-export the dataset")
     files = sorted((folder / "meta" / "episodes").glob("*/*.parquet"))
     if not files:
         raise SettingError(f"root={str(root)!r} is not a LeRobotDataset: it has no meta/episodes/*/*.parquet")
     columns = [name for name in pq.read_schema(files[0]).names if not name.startswith("stats/")]
     episodes = pd.concat([pq.read_table(path, columns=columns).to_pandas() for path in files])
     stats_path = folder / "meta" / "stats.json"
-    stats = json.loads(stats_path.read_text()) if stats_path.is_file() else {}
+    stats = read_json(stats_path, root) if stats_path.is_file() else {}
     return Recording(folder, info, stats, episodes.sort_values("episode_index").reset_index(drop=True))
+
+
+def read_json(path: Path, root) -> dict:
+    """A meta/*.json file, or a one-line SettingError naming it and where it breaks."""
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        where = path.relative_to(Path(root).expanduser()).as_posix()
+        raise SettingError(f"root={str(root)!r}: {where} is not valid JSON ({error.msg} at line {error.lineno}, column {error.colno}): repair or re-export the dataset") from None
+
+
+def check_frames(recording: Recording, table: pd.DataFrame) -> None:
+    """Refuse, in one line, an episode whose data rows are not frames 0..length-1 of meta/episodes'
+    `length`: a frame_index that skips (a window would span the gap as if the frames were
+    contiguous) or a row count that disagrees with the episode's length."""
+    lengths = recording.episodes.set_index("episode_index")["length"]
+    for episode, frames in table.groupby("episode_index").frame_index:
+        frames = frames.to_numpy()
+        steps = np.flatnonzero(np.diff(frames) != 1)
+        if len(steps):
+            at = int(steps[0])
+            raise SettingError(
+                f"root={str(recording.root)!r}: episode {int(episode)}'s frame_index goes from {int(frames[at])} to {int(frames[at + 1])} "
+                "(a gap, which windows would span as if its frames were contiguous): repair the recording or remove the episode"
+            )
+        if episode in lengths and len(frames) != int(lengths[episode]):
+            raise SettingError(
+                f"root={str(recording.root)!r}: episode {int(episode)} has {len(frames)} data rows but meta/episodes says length {int(lengths[episode])}: "
+                "repair the recording or re-export it"
+            )
 
 
 def read_frames_table(recording: Recording, columns: list[str]) -> pd.DataFrame:
@@ -117,16 +150,22 @@ def decode_camera(recording: Recording, table: pd.DataFrame, camera: str, height
     prefix = f"videos/{camera}/"
     for (chunk, file), rows in table.groupby([table.episode_index.map(episodes[prefix + "chunk_index"]), table.episode_index.map(episodes[prefix + "file_index"])]):
         path = recording.root / recording.info.get("video_path", VIDEO_PATH).format(video_key=camera, chunk_index=int(chunk), file_index=int(file))
+        if not path.is_file():
+            raise SettingError(f"camera={camera!r}: its video {path} is missing (meta/episodes names it): restore it or re-export the dataset")
         times, small, batch = [], [], []  # resized as decoded: a long video never sits in memory at full size
-        with av.open(str(path)) as container:
-            stream = container.streams.video[0]
-            for frame in container.decode(stream):
-                if frame.pts is not None:
-                    times.append(float(frame.pts * stream.time_base))
-                    batch.append(torch.from_numpy(frame.to_ndarray(format="rgb24")))
-                if len(batch) == 256:
-                    small.append(resize(torch.stack(batch).permute(0, 3, 1, 2), height, width, channels))
-                    batch = []
+        try:
+            with av.open(str(path)) as container:
+                stream = container.streams.video[0]
+                for frame in container.decode(stream):
+                    if frame.pts is not None:
+                        times.append(float(frame.pts * stream.time_base))
+                        batch.append(torch.from_numpy(frame.to_ndarray(format="rgb24")))
+                    if len(batch) == 256:
+                        small.append(resize(torch.stack(batch).permute(0, 3, 1, 2), height, width, channels))
+                        batch = []
+        except (av.error.FFmpegError, IndexError) as error:  # IndexError: a file with no video stream
+            why = getattr(error, "strerror", None) or str(error)
+            raise SettingError(f"camera={camera!r}: its video {path} cannot be decoded ({type(error).__name__}: {why}): it is truncated or corrupt; re-encode or re-export it") from None
         if batch:
             small.append(resize(torch.stack(batch).permute(0, 3, 1, 2), height, width, channels))
         times = np.array(times)

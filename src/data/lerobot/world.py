@@ -27,7 +27,7 @@ import torch
 from data import SettingError, cache
 from data.datamodule import SPLITS, SequenceDataModule
 from data.episodes import positive_int, source_hash
-from data.lerobot.format import DEFAULT_FEATURES, decode_camera, open_recording, read_frames_table, vectors
+from data.lerobot.format import DEFAULT_FEATURES, check_frames, decode_camera, open_recording, read_frames_table, vectors
 
 log = logging.getLogger(__name__)
 
@@ -92,7 +92,7 @@ class LeRobotDataModule(SequenceDataModule):
         if feature.get("dtype") not in ("float32", "float64") or len(feature.get("shape", [])) != 1:
             raise SettingError(f"action_key={action_key!r} is a {feature.get('dtype')} of shape {feature.get('shape')}, not a vector: name a float feature of shape [n]")
         if action_norm not in ("mean_std", "none"):
-            raise SettingError(f"action_norm={action_norm!r} is invalid: use mean_std (the dataset's stats) or none")
+            raise SettingError(f"action_norm={action_norm!r} is invalid: use mean_std (the training episodes' mean and std) or none")
         if channels not in (1, 3):
             raise SettingError(f"channels={channels} is invalid: use 1 (grey) or 3 (RGB)")
         if split not in ("auto", "seeded"):
@@ -161,6 +161,7 @@ class LeRobotDataModule(SequenceDataModule):
                     cache.ensure_writable(self.cache_dir)
                     started = time.perf_counter()
                     table = read_frames_table(self.recording, [self.action_key])
+                    check_frames(self.recording, table)
                     tensors = {
                         "frames": decode_camera(self.recording, table, self.camera, self.height, self.width, self.channels),
                         "actions": torch.tensor(vectors(table[self.action_key])),
@@ -171,19 +172,17 @@ class LeRobotDataModule(SequenceDataModule):
                     log.info("lerobot %s: decoded %d frames in %.1f s, cached as %s/%s.pt", self.recording.root, len(table), info["decode_s"], self.cache_dir, name)
                 else:
                     log.info("lerobot %s: loaded %s/%s.pt", self.recording.root, self.cache_dir, name)
-            mean, std = self.action_scale(tensors["actions"])
+            train = torch.isin(tensors["episode_index"], torch.tensor(self.split_episodes["train"]))
+            mean, std = self.action_scale(tensors["actions"][train])
             self.decoded = tensors | {"actions": (tensors["actions"] - mean) / std}
         return self.decoded
 
-    def action_scale(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The mean and std that normalise the action: the dataset's stats.json, else all its frames'."""
+    def action_scale(self, train_actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mean and std that normalise the action: the training episodes' (not meta/stats.json's,
+        which count the test split too: the test split is read once, for the final numbers)."""
         if self.action_norm == "none":
-            return torch.zeros(actions.shape[1]), torch.ones(actions.shape[1])
-        stats = self.recording.stats.get(self.action_key, {})
-        if "mean" in stats and "std" in stats:
-            mean, std = torch.tensor(stats["mean"], dtype=torch.float32), torch.tensor(stats["std"], dtype=torch.float32)
-        else:
-            mean, std = actions.mean(0), actions.std(0)
+            return torch.zeros(train_actions.shape[1]), torch.ones(train_actions.shape[1])
+        mean, std = train_actions.mean(0), train_actions.std(0)
         return mean, torch.where(std > 0, std, torch.ones_like(std))
 
     def generate(self, split: str, seed: int) -> dict[str, torch.Tensor]:
@@ -217,6 +216,6 @@ class LeRobotDataModule(SequenceDataModule):
             f"recorded data ({self.recording.root.name}): no counterfactual futures, so no cf metrics; camera {self.camera}"
             + (f" resized from {shape[0]} x {shape[1]} to {self.height} x {self.width}" if list(shape[:2]) != [self.height, self.width] else "")
             + (" made grey" if self.channels == 1 else "")
-            + f"; actions {'normalised by the dataset stats (mean, std)' if self.action_norm == 'mean_std' else 'as recorded'}"
+            + f"; actions {'normalised by the training episodes (mean, std)' if self.action_norm == 'mean_std' else 'as recorded'}"
             + (f", {self.frame_stride} recorded actions per step" if self.frame_stride > 1 else "")
         ]
