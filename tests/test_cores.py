@@ -7,10 +7,12 @@ import signal
 import subprocess
 import sys
 
+import pytest
 import torch
 from conftest import QUICK
 from mlflow import MlflowClient
 
+from bench.errors import ConfigError
 from bench.run import cores
 from bench.run.cores import SharedCores, live_runs
 
@@ -66,3 +68,37 @@ def test_a_run_beside_another_takes_its_share_and_says_why(workdir):
     assert max(map(int, tags["0"]["torch_threads"].split(","))) <= max(1, cores.DEFAULT_THREADS // 2) and "bench runs on this machine" in tags["0"]["torch_threads_why"]
     assert tags["1"]["torch_threads"] == "3" and tags["1"]["torch_threads_why"] == "threads=3"
     assert "bench runs on this machine" in shared.stdout  # the run's log line says it too
+
+
+def test_runs_under_other_tmpdirs_count_each_other(tmp_path):
+    """SLURM gives each job a TMPDIR of its own, and a slot folder per TMPDIR (or per user) saw no
+    other run: the folder is the machine's, so a run started under another TMPDIR is counted here."""
+    (tmp_path / "job").mkdir()
+    code = "from bench.run.cores import SharedCores; import time; SharedCores(None).__enter__(); print('held', flush=True); time.sleep(60)"
+    before = live_runs()
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env={**os.environ, "TMPDIR": str(tmp_path / "job")})
+    try:
+        assert child.stdout.readline().strip() == "held"
+        assert live_runs() == before + 1
+    finally:
+        child.kill()
+        child.wait()
+    assert live_runs() == before
+    assert cores.FOLDER.stat().st_mode & 0o1777 == 0o1777  # every user may add a slot, only its owner remove it
+
+
+def test_a_slot_folder_that_cannot_count_the_machine_is_refused(tmp_path, monkeypatch):
+    """On a network filesystem flock is emulated per process (a run could remove its own slot), and
+    a folder of another user's without the sticky bit lets that user remove everyone's: one line each."""
+    monkeypatch.setattr(cores, "filesystem", lambda folder: "nfs4")
+    with pytest.raises(ConfigError, match=r"^the shared-cores folder .*/slots is on nfs4, where flock does not lock across processes: run with threads=N"):
+        SharedCores(None, tmp_path / "slots").__enter__()
+    monkeypatch.setattr(cores, "filesystem", lambda folder: "ext4")
+    foreign = tmp_path / "foreign"
+    foreign.mkdir(mode=0o777)
+    os.chown(foreign, 12345, 12345)
+    with pytest.raises(ConfigError, match=r"belongs to uid 12345 and is not sticky: remove it"):
+        SharedCores(None, foreign).__enter__()
+    foreign.chmod(0o1777)
+    with SharedCores(None, foreign) as held:
+        assert held.runs == 1

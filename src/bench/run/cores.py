@@ -4,7 +4,8 @@ torch's OpenMP threads spin while they wait for work, which makes a run alone fa
 that each spin a thread on every core keep preempting each other's spinners, and on a 2-core
 machine a pair took 6.6 times as long as the same two runs one after the other (README, "Runs that
 share a machine"). Passive waiting (OMP_WAIT_POLICY=PASSIVE) cures the pair and slows a run alone
-by half. So each run holds a slot, a locked file in one folder per user of the machine, for its
+by half. So each run holds a slot, a locked file in one folder of the machine (every user's and
+every TMPDIR's runs alike: /dev/shm/bench-runs, sticky and world-writable like /tmp), for its
 life, and uses torch's default thread count divided by the slots held (at least one), recounted
 once a second while it trains, validates and tests: alone it keeps every thread, and runs that
 start or end beside it change its share within a second. `threads=N` fixes the count (the run
@@ -17,7 +18,7 @@ import contextlib
 import fcntl
 import logging
 import os
-import tempfile
+import stat
 import time
 import uuid
 from pathlib import Path
@@ -25,9 +26,13 @@ from pathlib import Path
 import lightning as L
 import torch
 
+from bench.errors import ConfigError
+
 log = logging.getLogger("bench")
 
-FOLDER = Path(tempfile.gettempdir()) / f"bench-runs-{os.getuid()}"
+# The machine's own, whatever TMPDIR says (SLURM gives each job its own): memory-backed where there is one.
+FOLDER = (Path("/dev/shm") if Path("/dev/shm").is_dir() else Path("/tmp")) / "bench-runs"
+NETWORK_FILESYSTEMS = ("nfs", "nfs4", "cifs", "smb3", "smbfs", "fuse.sshfs", "lustre", "gpfs", "ceph", "9p")
 DEFAULT_THREADS = torch.get_num_threads()  # torch's own choice here (OMP_NUM_THREADS, else the cores), before any run changes it
 RECOUNT_S = 1.0
 
@@ -45,11 +50,42 @@ def live_runs(folder: Path = FOLDER) -> int:
         except BlockingIOError:
             count += 1
         else:  # nobody holds it: its run died without releasing it (kill -9)
-            with contextlib.suppress(FileNotFoundError):
+            with contextlib.suppress(FileNotFoundError, PermissionError):  # another user's: the sticky folder keeps it theirs
                 path.unlink()
         finally:
             os.close(fd)
     return count
+
+
+def filesystem(folder: Path) -> str:
+    """The type of the filesystem that holds `folder` (/proc/mounts' longest mount point above it)."""
+    folder, best, kind = folder.resolve(), -1, ""
+    with contextlib.suppress(OSError), open("/proc/mounts") as mounts:
+        for line in mounts:
+            fields = line.split()
+            point = Path(fields[1].replace("\\040", " "))
+            if (folder == point or point in folder.parents) and len(point.parts) > best:
+                best, kind = len(point.parts), fields[2]
+    return kind
+
+
+def slot_folder(folder: Path) -> Path:
+    """`folder`, made if need be as every user's (mode 1777: anyone may add a slot, only its owner
+    remove it), refused in one line where it cannot count the machine's runs: on a network
+    filesystem (flock there is emulated per process, so a run could remove its own slot), or owned by
+    another user without the sticky bit (who could remove everyone's)."""
+    kind = filesystem(folder.parent)
+    if kind in NETWORK_FILESYSTEMS:
+        raise ConfigError(f"the shared-cores folder {folder} is on {kind}, where flock does not lock across processes: run with threads=N, or from a machine-local /tmp")
+    try:
+        folder.mkdir()
+        folder.chmod(0o1777)  # past the umask
+    except FileExistsError:
+        pass
+    info = folder.stat()
+    if info.st_uid not in (0, os.getuid()) and not info.st_mode & stat.S_ISVTX:
+        raise ConfigError(f"the shared-cores folder {folder} belongs to uid {info.st_uid} and is not sticky: remove it (it is made again, mode 1777), or run with threads=N")
+    return folder
 
 
 class SharedCores(L.Callback):
@@ -62,9 +98,9 @@ class SharedCores(L.Callback):
         self.used: set[int] = set()  # every count the run took
 
     def __enter__(self) -> SharedCores:
-        self.folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        slot_folder(self.folder)
         partial = self.folder / f".{uuid.uuid4().hex}"  # not a *.run yet: nobody counts it before it is locked
-        self.fd = os.open(partial, os.O_RDWR | os.O_CREAT, 0o600)
+        self.fd = os.open(partial, os.O_RDWR | os.O_CREAT, 0o644)  # readable: other users' runs count it
         fcntl.flock(self.fd, fcntl.LOCK_EX)
         self.path = partial.with_name(f"{os.getpid()}-{partial.name[1:9]}.run")
         os.rename(partial, self.path)  # the lock goes with the file
