@@ -7,7 +7,7 @@ run's logged model in the loop, scored by task success, as a new run that points
 
 On `plan.episodes` held-out episodes of the run's world (data/control.py: the goal is the frame the
 episode's own actions reach `plan.horizon` steps after its first `plan.context` frames), the same
-planner (bench/planner.py: CEM, receding horizon) acts with three models of the world in turn,
+planner (control/planner.py: CEM, receding horizon) acts with three models of the world in turn,
 from the same state and with the same random draws:
 - `model`: the run's model, in its closed loop from the true frames seen so far;
 - `random`: no planning, a uniformly random action each step (the floor);
@@ -43,7 +43,7 @@ from bench.errors import ConfigError
 from bench.evaluate import load_logged, run_command
 from bench.run import figures, ranks
 from bench.tracking.provenance import run_modules, source_tags
-from bench.tracking.selection import EPISODES_ARTIFACT
+from bench.tracking.selection import EPISODE_FIELDS, EPISODES_ARTIFACT
 from bench.tracking.store import RetryingClient, ensure_experiment, latest_run, log_config, log_results
 from bench.tracking.uris import where_to_view
 from data import cache
@@ -137,7 +137,7 @@ def episodes_table(planned: list[dict], shared: dict[str, dict[str, torch.Tensor
              "tied_steps": r["tied"], "redrawn": r["redrawn"]} for i, r in enumerate(planned)]  # fmt: skip
     for planner, result in shared.items():
         rows += [{"episode": i, "planner": planner, "success": bool(s), "final_distance": float(d)} for i, (s, d) in enumerate(zip(result["success"], result["distance"]))]
-    return pd.DataFrame(rows, columns=["episode", "planner", "success", "final_distance", "steps", "tied_steps", "redrawn"])
+    return pd.DataFrame(rows, columns=EPISODE_FIELDS)
 
 
 def code_hash() -> str:

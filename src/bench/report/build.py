@@ -41,7 +41,7 @@ from bench.report.verdicts import (
     HEADLINE, blind_planners, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines,
     unscored,
 )  # fmt: skip
-from bench.tracking.selection import EPISODES_ARTIFACT, Selection, column, labels, select_runs, settings_of, swept_keys
+from bench.tracking.selection import EPISODE_FIELDS, EPISODES_ARTIFACT, Selection, column, labels, select_runs, settings_of, swept_keys
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -184,7 +184,7 @@ def build(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame,
     return blocks, tables | ({"control_contrasts": successes} if len(successes) else {}) | ({"control_episodes": episodes} if len(episodes) else {})
 
 
-EPISODE_COLUMNS = ["seed", "run_id", "control_run_id", "episode", "planner", "success", "final_distance", "steps", "tied_steps", "redrawn"]
+EPISODE_COLUMNS = ["seed", "run_id", "control_run_id", *EPISODE_FIELDS]
 
 
 def control_episodes(client, runs: pd.DataFrame) -> pd.DataFrame:

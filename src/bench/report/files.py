@@ -42,31 +42,30 @@ def load(folders: list[Path], name: str | None = None) -> tuple[Selection, pd.Da
     """(selection, curves, control episodes) of the reports in `folders`, merged into one: the parts
     of one study, each run counted once. Raises LookupError naming the fix where a folder holds no
     report's inputs, or where the parts ran different code or declare different contrasts."""
-    parts = []
     for folder in folders:
         missing = [file for file in (RUNS, CURVES, SELECTION) if not (folder / file).is_file()]
         if missing:
             raise LookupError(f"--from {folder}: no {', '.join(missing)} there: give the folder of a report written with its inputs (by this version of bench.report)")
-        episodes = read_table(folder / EPISODES).drop(columns="configuration") if (folder / EPISODES).is_file() else pd.DataFrame()
-        parts.append((folder, json.loads((folder / SELECTION).read_text()), read_table(folder / RUNS), read_table(folder / CURVES), episodes))
-    versions = {str(folder): sorted(set(column(runs, "tags.code_version")) - {""}) for folder, _, runs, _, _ in parts}
-    if len(parts) > 1 and len({version for found in versions.values() for version in found}) > 1:
+    metas = [json.loads((folder / SELECTION).read_text()) for folder in folders]
+    runs = [read_table(folder / RUNS) for folder in folders]
+    episodes = [read_table(folder / EPISODES).drop(columns="configuration") for folder in folders if (folder / EPISODES).is_file()]
+    versions = {str(folder): sorted(set(column(part, "tags.code_version")) - {""}) for folder, part in zip(folders, runs)}
+    if len(folders) > 1 and len({version for found in versions.values() for version in found}) > 1:
         listed = "; ".join(f"{folder}: {', '.join(found) or 'none'}" for folder, found in versions.items())
         raise LookupError(f"--from: the parts ran different code (code_version {listed}): merge only parts run from one commit")
-    declared = {json.dumps(meta["contrasts"]) for _, meta, _, _, _ in parts}
+    declared = {json.dumps(meta["contrasts"]) for meta in metas}
     if len(declared) > 1:
         raise LookupError(f"--from: the parts declare different contrasts ({' vs '.join(sorted(declared))}): name the ones to score with --contrast")
-    plans = {meta["plan"] for _, meta, *_ in parts} - {""}
+    plans = {meta["plan"] for meta in metas} - {""}
     if len(plans) > 1:
         raise LookupError(f"--from: the parts show control runs of different plans ({' vs '.join(sorted(plans))}): write each part with the same --plan")
-    first = parts[0][1]
+    first = metas[0]
     selection = Selection(
-        name=name or first["name"], uri=first["uri"] if len({meta["uri"] for _, meta, *_ in parts}) == 1 else "several stores",
-        runs=pd.concat([runs for _, _, runs, _, _ in parts], ignore_index=True).drop_duplicates("run_id"),
-        parent_id=first["parent_id"] if len(parts) == 1 else None, command="; ".join(dict.fromkeys(meta["command"] for _, meta, *_ in parts if meta["command"])) or None,
-        contrasts=first["contrasts"], evaluations=sum(meta["evaluations"] for _, meta, *_ in parts), controls=sum(meta["controls"] for _, meta, *_ in parts),
-        plan=first["plan"], other_plans=[plan for _, meta, *_ in parts for plan in meta["other_plans"]],
+        name=name or first["name"], uri=first["uri"] if len({meta["uri"] for meta in metas}) == 1 else "several stores",
+        runs=pd.concat(runs, ignore_index=True).drop_duplicates("run_id"),
+        parent_id=first["parent_id"] if len(metas) == 1 else None, command="; ".join(dict.fromkeys(meta["command"] for meta in metas if meta["command"])) or None,
+        contrasts=first["contrasts"], evaluations=sum(meta["evaluations"] for meta in metas), controls=sum(meta["controls"] for meta in metas),
+        plan=next(iter(plans), ""), other_plans=[plan for meta in metas for plan in meta["other_plans"]],
     )  # fmt: skip
-    curves = pd.concat([curves for _, _, _, curves, _ in parts], ignore_index=True).drop_duplicates(["run_id", "key", "step"])
-    episodes = pd.concat([episodes for *_, episodes in parts], ignore_index=True) if any(len(e) for *_, e in parts) else pd.DataFrame()
-    return selection, curves, episodes
+    curves = pd.concat([read_table(folder / CURVES) for folder in folders], ignore_index=True).drop_duplicates(["run_id", "key", "step"])
+    return selection, curves, pd.concat(episodes, ignore_index=True) if episodes else pd.DataFrame()

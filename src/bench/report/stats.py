@@ -187,19 +187,20 @@ def improves(loss: float, best: float, min_delta: float) -> bool:
     return loss < best - min_delta * abs(best)
 
 
+def waits(losses, min_delta: float) -> list[int]:
+    """After each validation (in order), how many in a row have not improved on the best so far:
+    the count the rule of bench.run.callbacks.PlateauStopping keeps."""
+    best, waited, counts = math.inf, 0, []
+    for loss in losses:
+        best, waited = (loss, 0) if best == math.inf or improves(loss, best, min_delta) else (best, waited + 1)
+        counts.append(waited)
+    return counts
+
+
 def plateau_at(losses, patience: int, min_delta: float) -> int | None:
-    """The index of the validation at which early stopping on these losses (in order) stops: the
-    patience-th validation in a row that does not improve on the best so far. None if it never would.
-    The same rule as bench.run.callbacks.PlateauStopping, for runs logged before it existed."""
-    best, waited = math.inf, 0
-    for index, loss in enumerate(losses):
-        if best == math.inf or improves(loss, best, min_delta):
-            best, waited = loss, 0
-        else:
-            waited += 1
-            if waited >= patience:
-                return index
-    return None
+    """The index of the validation at which early stopping on these losses stops: the patience-th
+    in a row that does not improve on the best so far. None if it never would."""
+    return next((index for index, waited in enumerate(waits(losses, min_delta)) if waited >= patience), None)
 
 
 def ended_on_plateau(losses, patience: int, min_delta: float) -> bool:
@@ -207,13 +208,8 @@ def ended_on_plateau(losses, patience: int, min_delta: float) -> bool:
     validations did not improve on the best before them. A run whose rule would have fired at some
     validation but which then improved a lot (1.0, 0.995, ..., 0.991, then 0.5, 0.3) was still
     learning when it ended: it ended on its budget."""
-    best, waited = math.inf, 0
-    for loss in losses:
-        if best == math.inf or improves(loss, best, min_delta):
-            best, waited = loss, 0
-        else:
-            waited += 1
-    return best != math.inf and waited >= patience
+    counts = waits(losses, min_delta)
+    return bool(counts) and counts[-1] >= patience
 
 
 def rank_correlation(x, y) -> tuple[float, float, str]:

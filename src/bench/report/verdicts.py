@@ -18,7 +18,7 @@ from bench.tracking.selection import column
 HEADLINE = "test/mse"
 BASELINE = "baseline/copylast_mse"  # copy-last on the same test batches, logged by every run
 CONTRAST_METRICS = ["test/mse", "rollout/mse_closed", "cf/mse"]  # the headline metrics every contrast scores
-SUCCESS = "control/success"  # bench.control's share of goals reached: contrasts score its paired difference
+SUCCESS = "control/success"  # bench.control's share of goals reached: contrasts pair its episodes (episode_contrast)
 COPY_LAST = "copy-last"  # the reference in contrasts and tables
 ALPHA = 0.05
 

@@ -39,9 +39,10 @@ def imports(path: Path, name: str, modules: set[str]) -> set[str]:
     return {module for module in found if module in modules} - {name}
 
 
-def import_graph(root: Path, packages: tuple[str, ...] | None = None) -> dict[str, set[str]]:
-    """{module: the project modules it imports} for the packages under `root`."""
-    files = modules_under(root, packages)
+def import_graph(root: Path, packages: tuple[str, ...] | None = None, files: dict[str, Path] | None = None) -> dict[str, set[str]]:
+    """{module: the project modules it imports} for the packages under `root` (or the modules
+    `files`, modules_under's answer, where the caller has it already)."""
+    files = modules_under(root, packages) if files is None else files
     return {name: imports(path, name, set(files)) for name, path in files.items()}
 
 

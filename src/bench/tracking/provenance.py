@@ -56,7 +56,7 @@ def code_files(modules: tuple[str, ...] = (ENTRY,), packages_root: Path | None =
     root = packages_root or Path(__file__).resolve().parents[2]  # src/ (or site-packages): bench/tracking/provenance.py up two
     checkout = root.parent if root.name == "src" and (root.parent / "conf" / "config.yaml").is_file() else None
     modules_files = modules_under(root, PACKAGES)
-    needed = closure(import_graph(root, PACKAGES), modules)  # about 0.1 s: every module's source parsed
+    needed = closure(import_graph(root, files=modules_files), modules)  # about 0.1 s: every module's source parsed
     prefix = "src/" if checkout else ""
     files = {prefix + modules_files[name].relative_to(root).as_posix(): modules_files[name] for name in needed}
     for folder in {modules_files[name].parent for name in needed}:

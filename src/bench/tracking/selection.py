@@ -17,7 +17,8 @@ import pandas as pd
 
 REUSED_IN_TAG = "reused_in_sweeps"  # on a FINISHED run: the later sweeps that reused it (bench.run.job.reuse)
 CONTRASTS_TAG = "contrasts"  # on a sweep's parent run: its preset's report.contrasts, as JSON
-EPISODES_ARTIFACT = "control/episodes.csv"  # on a bench.control run: one row per episode and planner
+EPISODES_ARTIFACT = "control/episodes.csv"  # on a bench.control run: one row per episode and planner, these columns
+EPISODE_FIELDS = ["episode", "planner", "success", "final_distance", "steps", "tied_steps", "redrawn"]
 
 
 @dataclass
