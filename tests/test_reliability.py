@@ -80,7 +80,9 @@ def test_kill_9_then_rerun_resumes_into_the_same_run(workdir, tmp_path_factory):
 def test_a_resumed_run_counts_the_training_time_before_its_kill(make_cfg, workdir):
     """train_time_s is Lightning's Timer, whose elapsed time every checkpoint keeps: a fit resumed
     from last.ckpt adds the seconds the first one trained to its own (it counted its own only)."""
-    first_cfg, second_cfg = (make_cfg(["model=afa", *EPOCHS[:-1], f"trainer.max_epochs={epochs}"]) for epochs in (1, 3))
+    # two epochs before the kill, one after: the first fit's time outweighs what the resumed fit spends
+    # outside its Timer (loading last.ckpt), which one epoch did not always do on a loaded machine
+    first_cfg, second_cfg = (make_cfg(["model=afa", *EPOCHS[:-1], f"trainer.max_epochs={epochs}"]) for epochs in (2, 3))
     datamodule, model = prepare(first_cfg)
     with SharedCores(1) as cores:
         fit(first_cfg, datamodule, task_of(first_cfg, datamodule, model), workdir, None, False, cores)
