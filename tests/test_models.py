@@ -9,22 +9,41 @@ from models.afa_prednet import AFAPredNet
 from models.concat_prednet import ConcatPredNet
 from models.convlstm import ConvLSTMPredictor
 from models.copylast import CopyLast
+from models.predrnn import PredRNNv2, sampling_probabilities
 from models.prednet import PredNet
+from models.simvp import SimVP
+from bench.run.figures import unit_outputs
 from bench.run.task import PredictionTask, objective
 
 B, T, C, H, W, A = 3, 6, 1, 8, 12, 2
 
 
+def film_on(model: SimVP) -> SimVP:
+    """simvp_action with its FiLM weights drawn at random: they start at zero (the model starts as
+    SimVP), so a freshly built one would ignore the action until trained."""
+    for linear in model.film:
+        torch.nn.init.normal_(linear.weight, std=0.5)
+    return model
+
+
 def make(name: str, **kwargs):
+    """A small model of each kind, in eval mode: SimVP's BatchNorm pools the batch in training
+    (as the reference's does), which no test of time alignment can hold a model to."""
     sizes = {"stack_sizes": [C, 4], "r_stack_sizes": [4, 4], "height": H, "width": W}
+    recurrent = {"channels": C, "hidden_sizes": [4, 4], "kernel_size": 3, "height": H, "width": W}
+    simvp = {"channels": C, "window": 3, "hid_S": 4, "hid_T": 8, "N_T": 2, "height": H, "width": W}
     return {
         "prednet": lambda: PredNet(**sizes, **kwargs),
         "afa": lambda: AFAPredNet(num_gu=3, action_dim=A, **sizes, **kwargs),
         "concat": lambda: ConcatPredNet(action_dim=A, **sizes, **kwargs),
         "convlstm": lambda: ConvLSTMPredictor(channels=C, hidden_sizes=[4, 4], height=H, width=W, **kwargs),
         "convlstm_concat": lambda: ConvLSTMPredictor(channels=C, hidden_sizes=[4, 4], action="concat", action_dim=A, height=H, width=W),
+        "predrnn": lambda: PredRNNv2(**recurrent, **kwargs),
+        "predrnn_action": lambda: PredRNNv2(**recurrent, action="multiply", action_dim=A, **kwargs),
+        "simvp": lambda: SimVP(**simvp, **kwargs),
+        "simvp_action": lambda: film_on(SimVP(**simvp, action="film", action_dim=A, **kwargs)),
         "copylast": lambda: CopyLast(),
-    }[name]()
+    }[name]().eval()
 
 
 def inputs(seed: int = 0):
@@ -32,7 +51,7 @@ def inputs(seed: int = 0):
     return torch.rand(B, T, C, H, W, generator=generator), torch.rand(B, T, A, generator=generator)
 
 
-MODELS = ["prednet", "afa", "concat", "convlstm", "convlstm_concat", "copylast"]
+MODELS = ["prednet", "afa", "concat", "convlstm", "convlstm_concat", "predrnn", "predrnn_action", "simvp", "simvp_action", "copylast"]
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -41,6 +60,15 @@ def test_shape_and_range(name):
     predictions = make(name)(frames, actions)
     assert predictions.shape == frames.shape
     assert predictions.min() >= 0 and predictions.max() <= 1
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_the_units_figure_is_drawn_for_the_prednet_family_only(name):
+    """frames/units.png (every run logs it) shows generative units: a figure for the PredNet
+    family, None for a model without units, and never a crash on a model whose `run` differs."""
+    frames, actions = inputs()
+    figure = unit_outputs(make(name), {"frames": frames[0], "actions": actions[0]}, step=3)
+    assert (figure is not None) == (name in ("prednet", "afa", "concat"))
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -59,7 +87,7 @@ def test_prediction_never_sees_its_own_frame(name):
     assert not torch.equal(changed[:, t + 1 :], reference[:, t + 1 :])
 
 
-@pytest.mark.parametrize("name", ["afa", "concat", "convlstm_concat"])
+@pytest.mark.parametrize("name", ["afa", "concat", "convlstm_concat", "predrnn_action", "simvp_action"])
 def test_action_conditioned_models_use_the_previous_action(name):
     torch.manual_seed(0)
     model = make(name)
@@ -73,7 +101,8 @@ def test_action_conditioned_models_use_the_previous_action(name):
 
 
 # Every closed loop a model has: the PredNet family's two modes, the others' one.
-CLOSED_LOOP_CASES = [("prednet", "lotter"), ("prednet", "zero_error"), ("afa", "lotter"), ("afa", "zero_error"), ("concat", "lotter"), ("convlstm", None), ("copylast", None)]
+CLOSED_LOOP_CASES = [("prednet", "lotter"), ("prednet", "zero_error"), ("afa", "lotter"), ("afa", "zero_error"), ("concat", "lotter"), ("convlstm", None),
+                    ("predrnn", None), ("predrnn_action", None), ("simvp", None), ("simvp_action", None), ("copylast", None)]
 
 
 def closed_loop_case(name, mode):
@@ -123,6 +152,83 @@ def test_closed_loop_modes_feed_the_prediction_they_name(mode, fed):
     layer0 = errors[:, context:, 0]
     assert (layer0 == 0).all() if mode == "zero_error" else (layer0 > 0).all()
     assert model.closed_loop == "zero_error"  # the default (README: Closed loop)
+
+
+@pytest.mark.parametrize("name", ["convlstm", "predrnn", "predrnn_action", "simvp", "simvp_action"])
+def test_the_closed_loop_is_the_open_loop_fed_its_own_predictions(name):
+    """Models with one closed loop: from extrap_start on, x̂_t stands in for x_t. Feeding those
+    predictions as frames in open loop gives the same predictions (SimVP predicts the open steps in
+    one batched pass and the closed ones one at a time: both paths must agree)."""
+    model, frames, actions, context, closed = closed_loop_case(name, None)
+    fed = frames.clone()
+    fed[:, context:] = closed[:, context:].detach()
+    torch.testing.assert_close(model(fed, actions), closed, rtol=0, atol=1e-6)
+
+
+def test_simvp_reads_a_window_of_its_length():
+    """x̂_t reads x_{t-k}..x_{t-1}: changing x_1 changes x̂_2..x̂_{1+k} and nothing after."""
+    model, (frames, actions) = make("simvp"), inputs()
+    k = model.window
+    changed = frames.clone()
+    changed[:, 1] = 1.0 - frames[:, 1]
+    moved = (model(changed, actions) - model(frames, actions)).abs().amax(dim=(0, 2, 3, 4))
+    assert (moved[2 : 2 + k] > 0).all() and (moved[: 2] == 0).all() and (moved[2 + k :] == 0).all(), moved
+
+
+def test_predrnn_memory_zigzags():
+    """M flows up the stack within a step, then from the top cell at t-1 to the bottom cell at t."""
+    torch.manual_seed(0)
+    model, (frames, actions) = make("predrnn"), inputs()
+    seen = {layer: [] for layer in range(len(model.cells))}  # (M in, M out) per step
+    for layer, cell in enumerate(model.cells):
+        cell.register_forward_hook(lambda module, args, out, layer=layer: seen[layer].append((args[3], out[2])))
+    model(frames, actions)
+    top = len(model.cells) - 1
+    for t in range(1, T):
+        assert seen[0][t][0] is seen[top][t - 1][1]
+        assert seen[1][t][0] is seen[0][t][1]
+    assert (seen[top][T - 1][1] != 0).any()
+
+
+def test_predrnn_loss_adds_the_decoupling_term():
+    """decouple = mean over steps t >= 1, layers, samples and channels of |cos(adapter(ΔC), adapter(ΔM))|,
+    each channel's map one vector; the loss is the pixel MSE plus decouple_beta times it."""
+    torch.manual_seed(0)
+    model, (frames, actions) = make("predrnn"), inputs()
+    deltas = []
+    for cell in model.cells:
+        cell.register_forward_hook(lambda module, args, out: deltas.append(out[3:]))
+    predictions, decouple = model.run(frames, actions)
+    cosines = [torch.cosine_similarity(model.adapter(dc).flatten(2), model.adapter(dm).flatten(2), dim=2).abs().mean() for dc, dm in deltas[len(model.cells) :]]
+    torch.testing.assert_close(decouple, torch.stack(cosines).mean())
+    assert 0 < decouple < 1
+    loss, _ = model.loss(frames, actions)
+    torch.testing.assert_close(loss, torch.nn.functional.mse_loss(predictions[:, 1:], frames[:, 1:]) + model.decouple_beta * decouple)
+    decouple.backward()
+    assert model.adapter.weight.grad.abs().sum() > 0  # the adapter learns from the decoupling term only
+
+
+def test_predrnn_reverse_scheduled_sampling():
+    """The authors' schedule, in training only: r_eta (true context frames) rises from 0.5 to 1 and
+    eta (true frames past the context) falls from 0.5 to 0; at its end, training sees what
+    evaluation sees (teacher-forced, or the closed loop past extrap_start)."""
+    start, end, alpha = 500, 1000, 50
+    assert sampling_probabilities(0, start, end, alpha) == sampling_probabilities(start - 1, start, end, alpha) == (0.5, 0.5)
+    r_eta, eta = sampling_probabilities(start + alpha, start, end, alpha)
+    assert r_eta == pytest.approx(1 - 0.5 / torch.e) and eta == pytest.approx(0.5 - 0.5 * alpha / (end - start))
+    assert sampling_probabilities(end, start, end, alpha) == (1.0, 0.0)
+
+    torch.manual_seed(0)
+    model, (frames, actions) = make("predrnn", sampling=[start, end, alpha]), inputs()
+    evaluated = [model.loss(frames, actions, extrap)[0] for extrap in (None, 2)]
+    assert int(model.iteration) == 0  # evaluation does not advance the schedule
+    model.train()
+    early = model.loss(frames, actions)[0]  # iteration 0: half the inputs are the model's own predictions
+    assert int(model.iteration) == 1 and not torch.allclose(early, evaluated[0])
+    model.iteration.fill_(end)
+    for extrap, want in zip((None, 2), evaluated):
+        torch.testing.assert_close(model.loss(frames, actions, extrap)[0], want)
+    assert int(model.state_dict()["iteration"]) == end + 2  # saved with the checkpoint: a resumed run goes on
 
 
 def test_closed_loop_training_objective():
@@ -316,6 +422,12 @@ def test_prednet_step_follows_the_equations():
         (lambda: PredNet(stack_sizes=[1, 4, 8], r_stack_sizes=[4, 4, 8], height=6, width=12), "height=6"),
         (lambda: PredNet(stack_sizes=[1, 4], r_stack_sizes=[4, 4, 8]), "stack_sizes=[1, 4] and r_stack_sizes=[4, 4, 8]"),
         (lambda: ConvLSTMPredictor(action="film"), "action='film'"),
+        (lambda: PredRNNv2(hidden_sizes=[8, 4]), "hidden_sizes=[8, 4]"),
+        (lambda: PredRNNv2(action="multiply"), "action='multiply' needs a world with actions"),
+        (lambda: PredRNNv2(sampling=[10, 5, 1]), "sampling=[10, 5, 1]"),
+        (lambda: SimVP(hid_S=5), "hid_S=5"),
+        (lambda: SimVP(N_S=4, height=6), "height=6"),
+        (lambda: SimVP(action="concat"), "action='concat'"),
     ],
 )
 def test_bad_settings_name_the_key(build, message):

@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 from bench.run.app import prepare
 from bench.perf.cli import main, parse
@@ -56,7 +57,7 @@ def test_quick_benchmark_writes_valid_json(tmp_path):
     assert "Training step" in result.stdout  # the table is printed too
 
 
-@pytest.mark.parametrize("model", ["prednet", "afa", "concat", "convlstm", "convlstm_concat"])
+@pytest.mark.parametrize("model", ["prednet", "afa", "concat", "convlstm", "convlstm_concat", "predrnn", "predrnn_action", "simvp", "simvp_action"])
 def test_harness_size_is_the_model_the_harness_builds(make_cfg, model):
     """perf's `harness` size is composed from conf/, not restated: the same parameters as `python -m bench model=NAME`."""
     _, harness_model = prepare(make_cfg([f"model={model}", "data.num_sequences={train: 32, val: 32, test: 32}"]))
@@ -67,7 +68,10 @@ def test_harness_size_is_the_model_the_harness_builds(make_cfg, model):
     for size in SIZES:  # every size composes into a model that builds (3 and 4 layers need their own loss weights)
         cfg = size_config(model, size)
         built, _ = build(cfg)
-        assert len(built.cells) == len(cfg.model.get("stack_sizes", cfg.model.get("hidden_sizes")))
+        if "hid_S" in cfg.model:  # SimVP: the translator's blocks and the latent map's size
+            assert len(built.blocks) == cfg.model.N_T and built.encode(torch.zeros(1, built.channels, cfg.data.height, cfg.data.width))[0].shape[-2] == cfg.data.height // 2 ** (cfg.model.N_S // 2)
+        else:
+            assert len(built.cells) == len(cfg.model.get("stack_sizes", cfg.model.get("hidden_sizes")))
 
 
 def test_unknown_model_is_refused():

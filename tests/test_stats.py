@@ -36,6 +36,28 @@ def test_contrast_pairs_by_seed_not_by_position():
     assert result.n == 3 and result.ratio == pytest.approx(0.9) and result.a_lower == 3
 
 
+def test_a_model_that_predicts_exactly_wins_on_every_seed_and_is_said_so():
+    """An error of 0 on every seed (SimVP given the action solves the minimal world) has no log: the
+    contrast is not dropped as unpaired (it was, leaving the best model out of the verdicts), but
+    scored as a ratio of 0 or infinity over every seed, with nothing to test; mixed zeros are
+    still left out, seed by seed."""
+    from bench.report import verdicts
+
+    zero, errors = pd.Series([0.0] * 5, index=range(5)), pd.Series([1e-4, 2e-4, 1.5e-4, 1e-4, 3e-4], index=range(5))
+    lower, higher = stats.paired(zero, errors), stats.paired(errors, zero)
+    assert (lower.n, lower.ratio, lower.a_lower) == (5, 0.0, 5) and (higher.n, higher.ratio, higher.a_lower) == (5, math.inf, 0)
+    assert all(math.isnan(value) for value in (lower.low, lower.high, lower.p, lower.p_exact))
+    row = pd.Series({"A": "afa", "B": "simvp_action", **vars(higher), "unpaired": verdicts.unpaired(errors, zero)})
+    assert verdicts.verdict(row) == "**afa higher** on every seed (simvp_action exact: an error of 0)" and row.unpaired == ""
+    table = pd.DataFrame([{**row.to_dict(), "metric": "test/mse"}])
+    assert verdicts.contrast_table(table).ratio.iloc[0] == "∞"
+    mixed = zero.copy()
+    mixed[4] = 5e-5  # some seeds exact, one not: the log-ratio contrast of the seeds it can pair
+    partial = stats.paired(mixed, errors)
+    assert partial.n == 1 and partial.ratio == pytest.approx(0.5 / 3) and verdicts.unpaired(mixed, errors) == "0, 1, 2, 3"
+    assert stats.paired(zero, zero).n == 0  # both exact: nothing to tell apart
+
+
 def test_exact_sign_flip_floor():
     """Every seed on one side: the exact test's p is 2 / 2^n, so 3 seeds can never reach 0.05."""
     assert stats.sign_flip(np.log([0.5, 0.6, 0.7])) == pytest.approx(0.25)

@@ -94,7 +94,7 @@ def test_presets_compose(make_cfg, name):
     expected = {
         "gu_ablation": {"model.num_gu": "1,2,4,8", "seed": "0,1,2,3,4"},
         "gu_ablation_matched": {"model.num_gu": "1,2,4,8", "seed": "0,1,2,3,4"},
-        "model_comparison": {"model": "prednet,afa,concat,convlstm,convlstm_concat,copylast", "seed": "0,1,2,3,4"},
+        "model_comparison": {"model": "prednet,afa,concat,convlstm,convlstm_concat,predrnn,predrnn_action,simvp,simvp_action,copylast", "seed": "0,1,2,3,4"},
     }
     assert dict(sweeps) == expected.get(name, {})
     assert "* / copy-last" in cfg.report.contrasts  # every preset declares its contrasts
@@ -154,7 +154,7 @@ def test_gu_ablation_matched_varies_units_not_parameters(make_cfg):
     "overrides, count",
     [
         (["experiment=gu_ablation", "model.num_gu=1,2", "seed=0,1,2"], 6),
-        (["experiment=model_comparison", "data=linetracer", "data.workers=1", "seed=0,1"], 12),
+        (["experiment=model_comparison", "data=linetracer", "data.workers=1", "seed=0,1"], 20),
         (["model=copylast,prednet", "seed=0", "trainer.precision=32-true,bf16-mixed", "trainer.max_steps=5", "+model.nonexistent=1"], 4),
     ],
 )

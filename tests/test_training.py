@@ -51,9 +51,13 @@ def short_training(make_cfg, overrides: list[str], bf16: bool = False, epochs: i
     return TRAINED[key]
 
 
-@pytest.mark.parametrize("model", ["prednet", "afa", "concat", "convlstm", "convlstm_concat"])
+@pytest.mark.parametrize("model", ["prednet", "afa", "concat", "convlstm", "convlstm_concat", "predrnn", "predrnn_action", "simvp", "simvp_action"])
 def test_every_trainable_model_beats_the_blank_frame(make_cfg, model):
-    mse = short_training(make_cfg, [f"model={model}"])["test/mse"]
+    # PredRNN starts slowly: its decoupling term (0.1 |cos|) outweighs the pixel MSE at first, and
+    # four ST-LSTM layers deep, the default run leaves the blank frame after about 250 steps (700
+    # with the action). One layer without the term shows in 60 steps that cell and readout learn.
+    settings = ["model.hidden_sizes=[8]", "model.decouple_beta=0"] if model.startswith("predrnn") else []
+    mse = short_training(make_cfg, [f"model={model}", *settings])["test/mse"]
     assert mse < 0.9 * BLANK, f"{model}: test/mse {mse:.5f} after {STEPS} steps, blank frame {BLANK:.5f}"
 
 

@@ -1,7 +1,9 @@
 # @package _global_
-# All models on the same world and seeds, 0-4 (30 jobs): does the action help, and how much?
-# The action enters PredNet two ways (afa, concat) and the ConvLSTM one (convlstm_concat), each
-# next to its action-blind self (prednet, convlstm); copy-last is the zero line.
+# All models on the same world and seeds, 0-4 (50 jobs): does the action help, and how much?
+# The action enters PredNet two ways (afa, concat), the ConvLSTM one (convlstm_concat), PredRNN-V2
+# its authors' way (predrnn_action) and SimVP this project's (simvp_action), each next to its
+# action-blind self (prednet, convlstm, predrnn, simvp); copy-last is the zero line. AFA against the
+# two modern action-conditioned backbones asks whether its gate beats theirs.
 #   python -m bench +experiment=model_comparison   (a multirun by itself; data=linetracer for the robot)
 # Each model keeps its own defaults (conf/model/) and all get the same training budget (trainer.*);
 # each stops early on its own plateau of val/loss (train.patience, train.min_delta).
@@ -12,6 +14,10 @@ report:
     - afa / prednet
     - concat / prednet
     - convlstm_concat / convlstm
+    - predrnn_action / predrnn
+    - simvp_action / simvp
+    - afa / predrnn_action
+    - afa / simvp_action
     - "* / copy-last"
 
 trainer:
@@ -21,5 +27,5 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      model: prednet,afa,concat,convlstm,convlstm_concat,copylast
+      model: prednet,afa,concat,convlstm,convlstm_concat,predrnn,predrnn_action,simvp,simvp_action,copylast
       seed: 0,1,2,3,4

@@ -19,39 +19,45 @@ from omegaconf import DictConfig
 from bench.config import paths
 from bench.run.task import objective
 
-MODELS = ("prednet", "afa", "concat", "convlstm", "convlstm_concat")  # copy-last has nothing to train
+MODELS = ("prednet", "afa", "concat", "convlstm", "convlstm_concat", "predrnn", "predrnn_action", "simvp", "simvp_action")  # copy-last has nothing to train
 DEFAULT_MODELS = ("prednet", "afa", "concat", "convlstm")  # convlstm_concat costs what convlstm does
 PRECISIONS = ("32-true", "bf16-mixed")  # lightning.Trainer(precision=...)
 
 # Each size is `python -m bench model=NAME data=minimal` with these overrides: `data` for every
 # model, `prednet` for the PredNet family (prednet, afa, concat; the loss on layer 0, L_0, at
-# every depth), `convlstm` for the ConvLSTMs, whose hidden sizes are PredNet's R stack sizes.
+# every depth), `convlstm` for the ConvLSTMs, whose hidden sizes are PredNet's R stack sizes,
+# `predrnn` and `simvp` for those backbones (blind and action-conditioned alike), at widths that
+# grow with the frame as the others' do.
 SIZES = {
     "port": {
         "about": "the port's minimal config (zcrwind/PredNet_pytorch, for side-by-side ratios): 1x8x12, stacks 1/16, R 16/16, batch 32, T 10",
-        "data": [], "prednet": ["model.r_stack_sizes=[16,16]"], "convlstm": ["model.hidden_sizes=[16,16]"],
+        "data": [], "prednet": ["model.r_stack_sizes=[16,16]"], "convlstm": ["model.hidden_sizes=[16,16]"], "predrnn": [], "simvp": [],
         "warmup": 3, "repeats": 10,
     },
     "harness": {
-        "about": "the harness default: data=minimal and each model's conf/model/ as it is (prednet R 24/24, afa 2 x 16/16, convlstm 28/28)",
-        "data": [], "prednet": [], "convlstm": [],
+        "about": "the harness default: data=minimal and each model's conf/model/ as it is (prednet R 24/24, afa 2 x 16/16, convlstm 28/28, "
+        "predrnn 4 x 8, simvp hid_S 8, hid_T 30)",
+        "data": [], "prednet": [], "convlstm": [], "predrnn": [], "simvp": [],
         "warmup": 3, "repeats": 10,
     },
     "64": {
-        "about": "a 64 x 64 grey world with 3 layers: stacks 1/16/32, R 16/16/32, batch 8",
+        "about": "a 64 x 64 grey world with 3 layers: stacks 1/16/32, R 16/16/32, batch 8 (predrnn 4 x 16, simvp N_S 4, hid_S 16, hid_T 64)",
         "data": ["data.height=64", "data.width=64", "data.batch_size=8"],
         "prednet": ["model.stack_sizes=[1,16,32]", "model.r_stack_sizes=[16,16,32]", "model.layer_loss_weights=[1,0,0]"],
         "convlstm": ["model.hidden_sizes=[16,16,32]"],
+        "predrnn": ["model.hidden_sizes=[16,16,16,16]"], "simvp": ["model.N_S=4", "model.hid_S=16", "model.hid_T=64"],
         "warmup": 2, "repeats": 5,
     },
     "kitti": {
-        "about": "Lotter et al.'s KITTI configuration: 3x128x160, stacks and R 3/48/96/192, batch 4",
+        "about": "Lotter et al.'s KITTI configuration: 3x128x160, stacks and R 3/48/96/192, batch 4 (predrnn 4 x 64, simvp N_S 4, hid_S 32, hid_T 256)",
         "data": ["data.height=128", "data.width=160", "data.batch_size=4"],
         "prednet": ["model.stack_sizes=[3,48,96,192]", "model.r_stack_sizes=[3,48,96,192]", "model.layer_loss_weights=[1,0,0,0]"],
         "convlstm": ["model.channels=3", "model.hidden_sizes=[3,48,96,192]"],
+        "predrnn": ["model.channels=3", "model.hidden_sizes=[64,64,64,64]"], "simvp": ["model.channels=3", "model.N_S=4", "model.hid_S=32", "model.hid_T=256"],
         "warmup": 1, "repeats": 2,
     },
 }  # fmt: skip
+FAMILY_KEYS = (("stack_sizes", "prednet"), ("decouple_beta", "predrnn"), ("hid_S", "simvp"), ("hidden_sizes", "convlstm"))  # a key only that family has, first match
 ACTION_DIM = 2  # the minimal world's two actions
 
 
@@ -77,7 +83,7 @@ def size_config(name: str, size: str, settings: tuple[str, ...] = (), batch: int
     spec = SIZES[size]
     base = (f"model={name}", "data=minimal", *spec["data"], *([f"data.batch_size={batch}"] if batch else []))
     model = compose_config(base).model
-    family = "prednet" if "stack_sizes" in model else "convlstm" if "hidden_sizes" in model else None
+    family = next((family for key, family in FAMILY_KEYS if key in model), None)
     return compose_config((*base, *(spec[family] if family else []), *settings))
 
 

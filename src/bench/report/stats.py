@@ -78,8 +78,16 @@ class Contrast:
 
 def paired(a: pd.Series, b: pd.Series) -> Contrast:
     """Contrast of `a` over `b`, two Series of one metric indexed by seed (pairs where both have a
-    positive value; a seed that either lacks is left out)."""
+    positive value; a seed that either lacks is left out).
+
+    Where one side is exact (an error of 0) on every seed both have, and the other is not on any,
+    the ratio is 0 or infinite on each seed alike: the contrast says so (ratio 0 or inf, over those
+    seeds) with nothing to test, and no interval or p; see `exact`. Otherwise a seed with a 0 on
+    one side has no log-ratio and is left out."""
     both = pd.concat([a.rename("a"), b.rename("b")], axis=1).dropna().sort_index()  # by seed: the same sums whatever the runs' order
+    side = exact(both.a, both.b)
+    if side:
+        return Contrast(len(both), 0.0 if side == "A" else math.inf, math.nan, math.nan, math.nan, math.nan, int((both.a < both.b).sum()))
     both = both[(both.a > 0) & (both.b > 0)]
     n = len(both)
     if n == 0:
@@ -88,6 +96,19 @@ def paired(a: pd.Series, b: pd.Series) -> Contrast:
     a_lower = int((both.a < both.b).sum())
     mean, low, high, p, p_exact = mean_test(logs, LOG_RESOLUTION)
     return Contrast(n, math.exp(mean), math.exp(low), math.exp(high), p, p_exact, a_lower)
+
+
+def exact(a: pd.Series, b: pd.Series) -> str | None:
+    """"A" or "B": the side whose error is 0 on every one of these paired seeds while the other's is
+    positive on each, else None. Errors of 0 (a model that predicts the frames exactly) have no
+    log, and no seed-to-seed spread to test against: the other side is above it on every seed."""
+    if len(a) == 0:
+        return None
+    if (a == 0).all() and (b > 0).all():
+        return "A"
+    if (b == 0).all() and (a > 0).all():
+        return "B"
+    return None
 
 
 def mean_test(values: np.ndarray, resolution: float) -> tuple[float, float, float, float, float]:

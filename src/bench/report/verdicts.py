@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench.report.stats import Contrast, EpisodeContrast, ended_on_plateau, episode_contrast, holm, paired, rank_correlation
+from bench.report.stats import Contrast, EpisodeContrast, ended_on_plateau, episode_contrast, exact, holm, paired, rank_correlation
 from bench.tracking.selection import column
 
 HEADLINE = "test/mse"
@@ -160,8 +160,11 @@ def unscored(finished: pd.DataFrame, pairs: list[tuple[str, str]], table: pd.Dat
 
 def unpaired(a: pd.Series, b: pd.Series) -> str:
     """The seeds that `a` or `b` has but that the log-ratio contrast could not pair, e.g. "4": a seed
-    that failed on one side, or an error of 0, which has no log."""
-    seeds = (set(a.index) | set(b.index)) - (set(a[a > 0].index) & set(b[b > 0].index))
+    that failed on one side, or an error of 0, which has no log (unless one side is 0 on every
+    paired seed: stats.exact)."""
+    both = pd.concat([a.rename("a"), b.rename("b")], axis=1).dropna()
+    kept = set(both.index) if exact(both.a, both.b) else set(a[a > 0].index) & set(b[b > 0].index)
+    seeds = (set(a.index) | set(b.index)) - kept
     return ", ".join(str(seed) for seed in sorted(seeds))
 
 
@@ -226,6 +229,8 @@ def rank_line(summary: pd.DataFrame) -> str | None:
 
 
 def verdict(row) -> str:
+    if row.n and row.ratio in (0.0, math.inf):  # stats.exact: one side's error is 0 on every paired seed
+        return f"**{row.A} {'lower' if row.ratio == 0 else 'higher'}** on every seed ({row.A if row.ratio == 0 else row.B} exact: an error of 0)"
     if row.n < 2 or math.isnan(row.holm):
         return f"cannot tell with {row.n} paired seed{'s' if row.n != 1 else ''}"
     if row.holm < ALPHA:
@@ -239,7 +244,7 @@ def contrast_lines(table: pd.DataFrame) -> list[str]:
     for (a, b), group in table.groupby(["A", "B"], sort=False):
         parts = []
         for row in group.itertuples():
-            if math.isnan(row.holm):  # one paired seed: a ratio, nothing to test
+            if math.isnan(row.holm):  # one paired seed, or one side exact on every seed: a ratio, nothing to test
                 parts.append(f"{row.metric} ratio {row.ratio:.3g}, lower on {row.a_lower} of {row.n}{seeds_text(row)}: {verdict(row)}")
                 continue
             interval_text = "" if math.isnan(row.low) else f", 95% CI {row.low:.3g}–{row.high:.3g}"
@@ -250,7 +255,7 @@ def contrast_lines(table: pd.DataFrame) -> list[str]:
 
 def contrast_table(table: pd.DataFrame) -> pd.DataFrame:
     def number(value: float) -> str:
-        return "—" if math.isnan(value) else f"{value:.3g}" if value >= 0.001 else f"{value:.1e}"
+        return "—" if math.isnan(value) else "∞" if value == math.inf else f"{value:.3g}" if value >= 0.001 or value == 0 else f"{value:.1e}"
 
     return pd.DataFrame({
         "contrast": table.A + " / " + table.B, "metric": table.metric, "n": table.n, "ratio": table.ratio.map(number),

@@ -69,10 +69,11 @@ def error_curves(curves: dict[str, list[float]]):
 def unit_outputs(model, example: dict, step: int):
     """Paper Fig. 6-7: each generative unit's output and their modulated mix, per layer.
 
-    Shows the channel mean of each unit of every layer at `step`, for a model whose `run`
-    returns states with `units` (the PredNet family); returns None for other models.
+    Shows the channel mean of each unit of every layer at `step`, for a model with generative
+    units to mix (the PredNet family's `mix_units`, whose `run` returns states with `units`);
+    returns None for other models.
     """
-    if not hasattr(model, "run"):
+    if not hasattr(model, "mix_units"):
         return None
     _, _, states = model.run(example["frames"][None], example["actions"][None])
     state = states[step]
