@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -11,6 +12,8 @@ import time
 import pytest
 from mlflow.tracking import MlflowClient
 
+from bench.errors import ConfigError
+from bench.run import ranks
 from conftest import JOB_QUICK, QUICK, run_cli
 
 DDP = ["trainer.strategy=ddp", "trainer.devices=2", "trainer.accelerator=cpu", "threads=1"]
@@ -20,6 +23,91 @@ EPOCHS = [arg for arg in QUICK if not arg.startswith("trainer.max_epochs")] + ["
 def runs(workdir):
     client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
     return client, client.search_runs([client.get_experiment_by_name("bench").experiment_id])
+
+
+LAUNCHER_KEYS = ("SLURM_JOB_ID", "SLURM_STEP_ID", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_RESTART_COUNT", "TORCHELASTIC_RUN_ID",
+                 "TORCHELASTIC_USE_AGENT_STORE", "TORCHELASTIC_RESTART_COUNT", "MASTER_ADDR", "MASTER_PORT", "RANK", "LOCAL_RANK",
+                 "JSM_NAMESPACE_RANK", "NODE_RANK", ranks.LAUNCH, ranks.WAIT)  # fmt: skip
+
+
+@pytest.fixture
+def launcher(monkeypatch):
+    """A clean launcher environment: the test sets what a launcher would."""
+    for key in LAUNCHER_KEYS:
+        monkeypatch.setenv(key, "")  # recorded, so that teardown restores what launch_token sets too
+        monkeypatch.delenv(key)
+    return monkeypatch
+
+
+def test_a_requeued_slurm_job_is_a_new_launch(launcher):
+    """A requeue keeps SLURM_JOB_ID and the step id; its restart count names the new launch."""
+    for key, value in {"SLURM_JOB_ID": "7", "SLURM_STEP_ID": "0", "SLURM_NTASKS": "2", "SLURM_PROCID": "1"}.items():
+        launcher.setenv(key, value)
+    first = ranks.launch_token()
+    launcher.setenv("SLURM_RESTART_COUNT", "1")
+    assert ranks.launch_token() != first
+
+
+def test_torchrun_ranks_share_a_token_that_each_launch_draws_anew(launcher):
+    """torchrun without --rdzv-id says TORCHELASTIC_RUN_ID=none on every launch: rank zero draws the
+    token into the agent's store, the other ranks read it; a relaunch (a new agent, a new store)
+    draws another. A rank whose rank zero never writes is told so within BENCH_PLAN_WAIT_S."""
+    from torch.distributed import TCPStore
+
+    tokens = []
+    for _ in range(2):  # two launches of the same command
+        agent = TCPStore("127.0.0.1", 0, is_master=True, wait_for_workers=False)  # what torchrun's agent hosts
+        for key, value in {"TORCHELASTIC_RUN_ID": "none", "TORCHELASTIC_USE_AGENT_STORE": "True", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(agent.port)}.items():
+            launcher.setenv(key, value)
+        seen = []
+        for rank in (0, 1):
+            launcher.setenv("RANK", str(rank))
+            ranks.torchrun_token.cache_clear()  # each rank is its own process
+            seen.append(ranks.launch_token())
+        assert seen[0] == seen[1]
+        tokens.append(seen[0])
+    assert tokens[0] != tokens[1]
+    agent = TCPStore("127.0.0.1", 0, is_master=True, wait_for_workers=False)
+    launcher.setenv("MASTER_PORT", str(agent.port))
+    launcher.setenv(ranks.WAIT, "0.5")
+    launcher.setenv(ranks.LAUNCH, "left-over")  # a caller's BENCH_LAUNCH does not name a torchrun launch
+    with pytest.raises(ConfigError, match="no launch token from torchrun's store .* BENCH_PLAN_WAIT_S"):
+        ranks.launch_token()  # rank 1, and no rank zero
+
+
+def test_a_launcher_that_names_no_launch_is_refused_on_the_first_rank_beside_zero(launcher):
+    launcher.setenv("JSM_NAMESPACE_RANK", "1")
+    with pytest.raises(ConfigError, match="set BENCH_LAUNCH to one value per launch"):
+        ranks.launch_token()
+
+
+def test_a_rank_never_takes_another_launchs_plan_and_waits_for_rank_zero_bounded(launcher, tmp_path):
+    """The plan the launch before left (killed before it could withdraw it) is not this launch's:
+    the rank waits, at most BENCH_PLAN_WAIT_S for rank zero to show itself, then says so in one
+    line; while rank zero says it waits for the configuration's lock, the rank waits along."""
+    checkpoints = tmp_path / "checkpoints" / "abc"
+    launcher.setenv("RANK", "1")
+    launcher.setenv(ranks.WAIT, "0.5")
+    launcher.setenv(ranks.LAUNCH, "old")
+    ranks.publish(checkpoints, "run-of-the-old-launch", None)
+    launcher.setenv(ranks.LAUNCH, "new")
+    started = time.monotonic()
+    with pytest.raises(ConfigError, match="waited 0 s for rank 0's plan for config_hash abc .* BENCH_PLAN_WAIT_S"):
+        ranks.await_plan(checkpoints, poll_s=0.05)
+    assert time.monotonic() - started < 5
+
+    ranks.publish(checkpoints, None, None, waiting=True)  # rank zero of the new launch waits for the lock
+
+    def decide():
+        time.sleep(1.0)  # past the bound
+        ranks.publish(checkpoints, "the-run", None)
+
+    import threading
+
+    threading.Thread(target=decide).start()
+    assert ranks.await_plan(checkpoints, poll_s=0.05)["run_id"] == "the-run"
+    ranks.withdraw(checkpoints)  # rank zero, once the ranks have read it
+    assert not ranks.plan_file(checkpoints).exists()
 
 
 def test_ddp_trains_one_run_that_rank_zero_logs_resumes_and_scores_once(workdir, tmp_path_factory):
@@ -78,3 +166,50 @@ def test_ddp_in_a_multirun_trains_each_job_once(workdir):
     jobs = [run for run in everything if run.data.tags.get("sweep_parent") != "true"]
     assert sorted(run.data.tags["seed"] for run in jobs) == ["0", "1"] and len(everything) == 3
     assert all(run.info.status == "FINISHED" and run.data.tags["train_processes"] == "2" for run in jobs)
+
+
+def kill_tree(pid: int) -> None:
+    """kill -9 of a process and all its descendants (torchrun starts each rank in a session of its own)."""
+    tree = [pid]
+    for parent in tree:
+        tree += [int(child) for child in subprocess.run(["pgrep", "-P", str(parent)], capture_output=True, text=True).stdout.split()]
+    for member in tree:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(member, signal.SIGKILL)
+
+
+def test_a_torchrun_launch_killed_and_run_again_resumes_on_every_rank(workdir):
+    """torchrun without --standalone (TORCHELASTIC_RUN_ID=none on every launch): the killed launch
+    leaves its plan behind, and the relaunch's rank 1 took it for its own (it started fresh while
+    rank 0 resumed, then crashed). Each launch's plan is its own now: the same command again resumes
+    the one run on both ranks, and the finished run leaves no plan behind."""
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node=2", f"--master-port={port}", "-m", "bench", "model=afa", *EPOCHS, *DDP]
+    process = subprocess.Popen(command, cwd=workdir, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 240
+    while not list(workdir.glob("checkpoints/*/last.ckpt")) and time.monotonic() < deadline:
+        assert process.poll() is None, "the launch ended before it could be killed"
+        time.sleep(0.05)
+    time.sleep(0.5)  # let the checkpoint write complete
+    kill_tree(process.pid)  # the agent and both ranks, as a node that goes away
+    process.wait()
+    client, (killed,) = runs(workdir)
+    assert killed.info.status == "RUNNING"
+    assert list(workdir.glob("checkpoints/*.plan.json")), "the killed launch left its plan"
+
+    relaunch = subprocess.Popen(command, cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        output, _ = relaunch.communicate(timeout=300)
+    except subprocess.TimeoutExpired:
+        kill_tree(relaunch.pid)
+        output, _ = relaunch.communicate()
+        pytest.fail(f"the relaunch hung: {output[-3000:]}")
+    assert relaunch.returncode == 0, output[-3000:]
+    assert "resuming MLflow run" in output and output.count("results: model=afa") == 1
+    _, (run,) = runs(workdir)
+    assert run.info.status == "FINISHED" and run.data.tags["train_processes"] == "2" and run.data.tags["stopped_step"] == "6"
+    assert not list(workdir.glob("checkpoints/*.plan.json"))

@@ -136,3 +136,16 @@ def test_runs_started_together_are_timed_against_the_same_runs_in_sequence(tmp_p
     assert target["value"] == shared["throughput"]  # the shared rows only
     text = (tmp_path / "perf.md").read_text()
     assert "## Runs started together (`python -m bench model=afa trainer.max_steps=4 data.num_sequences=" in text and "| 2 | shared |" in text
+
+
+@pytest.mark.parametrize("groups, transposed", [(30, False), (1, False), (1, True)])
+def test_a_convolutions_flops_count_its_groups(groups, transposed):
+    """Forward and both gradients of a convolution each cost 2 x batch x positions x weight elements:
+    torch's counter agrees for a dense one and counted a depthwise one's gradients 30x too high."""
+    from bench.perf.workloads import flop_counter
+
+    conv = (torch.nn.ConvTranspose2d if transposed else torch.nn.Conv2d)(30, 30, 3, padding=1, groups=groups)
+    x = torch.rand(8, 30, 4, 6, requires_grad=True)
+    with flop_counter() as counter:  # what count_flops counts a training step with
+        conv(x).sum().backward()
+    assert counter.get_total_flops() == 3 * 2 * 8 * 4 * 6 * conv.weight.numel()

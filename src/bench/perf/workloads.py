@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 import os
 import statistics
 import sys
@@ -120,11 +121,27 @@ def train_step(model, optimizer, frames, actions, precision: str = "32-true") ->
     optimizer.step()
 
 
-def count_flops(model, optimizer, frames, actions, precision: str) -> int:
-    """FLOPs of one training step (forward + backward; the optimizer does no matmul/conv)."""
+def conv_backward_flop(grad_out_shape, x_shape, w_shape, bias, stride, padding, dilation, transposed, output_padding, groups, output_mask, out_shape, **kwargs) -> int:
+    """FLOPs of a convolution's backward, counting groups: torch's formula ignores them and counts a
+    depthwise convolution's gradients as a dense one's (30 channels: 10x the step's true count, and
+    SimVP's step at 220% of the matmul peak). Each gradient costs what the forward does, 2 x batch x
+    the positions the kernel visits (the output's; a transposed convolution's input's) x the
+    weight's elements, which already divide by the groups."""
+    positions = math.prod((x_shape if transposed else grad_out_shape)[2:])
+    forward = 2 * grad_out_shape[0] * positions * math.prod(w_shape)
+    return forward * (int(output_mask[0]) + int(output_mask[1]))
+
+
+def flop_counter():
+    """torch's FlopCounterMode, with convolutions' gradients counted per group (conv_backward_flop)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    counter = FlopCounterMode(display=False)
+    return FlopCounterMode(display=False, custom_mapping={torch.ops.aten.convolution_backward: conv_backward_flop})
+
+
+def count_flops(model, optimizer, frames, actions, precision: str) -> int:
+    """FLOPs of one training step (forward + backward; the optimizer does no matmul/conv)."""
+    counter = flop_counter()
     with counter:
         train_step(model, optimizer, frames, actions, precision)
     return counter.get_total_flops()

@@ -80,6 +80,7 @@ def config_lock(checkpoints: Path):
         lock.acquire(blocking=False)
     except Timeout:
         log.info("config_hash %s is running in another process; waiting for it", checkpoints.name)
+        ranks.publish(checkpoints, None, None, waiting=True)  # this launch's other ranks wait along
         lock.acquire()
     try:
         yield
@@ -164,6 +165,8 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
     except BaseException:
         client.set_terminated(run_id, "FAILED")
         raise
+    finally:
+        ranks.withdraw(checkpoints)
     client.set_terminated(run_id, "FINISHED")
     print_results(scalars, tags, where_to_view(uri, experiment_id, run_id))
     return scalars
