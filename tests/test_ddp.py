@@ -75,6 +75,18 @@ def test_torchrun_ranks_share_a_token_that_each_launch_draws_anew(launcher):
         ranks.launch_token()  # rank 1, and no rank zero
 
 
+def test_torchrun_without_a_store_needs_a_launch_name(launcher):
+    """With the agent's store turned off and no --rdzv-id, nothing names the launch: one line naming
+    the fix, and BENCH_LAUNCH when given."""
+    for key, value in {"TORCHELASTIC_RUN_ID": "none", "TORCHELASTIC_USE_AGENT_STORE": "False", "RANK": "1"}.items():
+        launcher.setenv(key, value)
+    with pytest.raises(ConfigError, match="pass --rdzv-id with a value unique to the launch, or set BENCH_LAUNCH"):
+        ranks.launch_token()
+    launcher.setenv(ranks.LAUNCH, "job-42")
+    ranks.torchrun_token.cache_clear()
+    assert ranks.launch_token() == "job-42"
+
+
 def test_a_launcher_that_names_no_launch_is_refused_on_the_first_rank_beside_zero(launcher):
     launcher.setenv("JSM_NAMESPACE_RANK", "1")
     with pytest.raises(ConfigError, match="set BENCH_LAUNCH to one value per launch"):
@@ -110,18 +122,25 @@ def test_a_rank_never_takes_another_launchs_plan_and_waits_for_rank_zero_bounded
     assert not ranks.plan_file(checkpoints).exists()
 
 
-def test_ddp_trains_one_run_that_rank_zero_logs_resumes_and_scores_once(workdir, tmp_path_factory):
-    """Lightning starts rank 1 by running the command again; it must neither wait for the lock rank
-    zero holds (the deadlock this guards) nor open a run of its own. kill -9 of rank zero ends rank
-    1 too, and the rerun resumes the one run on both ranks. The test split is scored once, whole,
-    by rank zero: bench.evaluate of the logged model in one process gives the same figures."""
-    command = [sys.executable, "-m", "bench", "model=afa", *EPOCHS, *DDP]
+def started_until_its_first_checkpoint(command: list[str], workdir) -> subprocess.Popen:
+    """`command` started in a session of its own, returned once it has written last.ckpt (a kill then
+    lands between checkpoints)."""
     process = subprocess.Popen(command, cwd=workdir, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.monotonic() + 240
     while not list(workdir.glob("checkpoints/*/last.ckpt")) and time.monotonic() < deadline:
         assert process.poll() is None, "the run ended before it could be killed"
         time.sleep(0.05)
     time.sleep(0.5)  # let the checkpoint write complete
+    return process
+
+
+def test_ddp_trains_one_run_that_rank_zero_logs_resumes_and_scores_once(workdir, tmp_path_factory):
+    """Lightning starts rank 1 by running the command again; it must neither wait for the lock rank
+    zero holds (the deadlock this guards) nor open a run of its own. kill -9 of rank zero ends rank
+    1 too, and the rerun resumes the one run on both ranks. The test split is scored once, whole,
+    by rank zero: bench.evaluate of the logged model in one process gives the same figures."""
+    command = [sys.executable, "-m", "bench", "model=afa", *EPOCHS, *DDP]
+    process = started_until_its_first_checkpoint(command, workdir)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     deadline = time.monotonic() + 60  # rank 1 sees gloo's connection close and exits
@@ -189,12 +208,7 @@ def test_a_torchrun_launch_killed_and_run_again_resumes_on_every_rank(workdir):
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node=2", f"--master-port={port}", "-m", "bench", "model=afa", *EPOCHS, *DDP]
-    process = subprocess.Popen(command, cwd=workdir, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.monotonic() + 240
-    while not list(workdir.glob("checkpoints/*/last.ckpt")) and time.monotonic() < deadline:
-        assert process.poll() is None, "the launch ended before it could be killed"
-        time.sleep(0.05)
-    time.sleep(0.5)  # let the checkpoint write complete
+    process = started_until_its_first_checkpoint(command, workdir)
     kill_tree(process.pid)  # the agent and both ranks, as a node that goes away
     process.wait()
     client, (killed,) = runs(workdir)

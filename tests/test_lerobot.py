@@ -71,6 +71,39 @@ def test_the_export_is_a_lerobot_v3_dataset(exported):
     assert len([c for c in episodes if c.startswith("stats/")]) == 8 * 10
 
 
+def test_the_dataset_is_hashed_once_per_state_of_its_files(tmp_path, monkeypatch):
+    """Every process hashed every byte of the recording before it could look up its cache: now the
+    content hash is kept beside the cache, keyed by the files' names, sizes and times, so a second
+    start reads no byte of them; an edited file is hashed again (a new content, a new cache), a
+    touched but unchanged one too, to the same content."""
+    from data.lerobot import world
+
+    root, cache_dir = tmp_path / "rec", tmp_path / "cache"
+    (root / "videos").mkdir(parents=True)
+    video = root / "videos" / "file-000.mp4"
+    video.write_bytes(b"frames" * 1000)
+    first = world.content_hash(root, str(cache_dir))
+    assert first == world.folder_hash(root)
+    hashed = []
+    monkeypatch.setattr(world, "folder_hash", lambda folder: hashed.append(folder) or "rehashed")
+    assert world.content_hash(root, str(cache_dir)) == first and not hashed  # the second start: sizes and times only
+    video.write_bytes(b"FRAMES" * 1000)  # same size, new bytes, new time
+    assert world.content_hash(root, str(cache_dir)) == "rehashed" and hashed == [root]
+
+
+def test_camera_stats_are_computed_on_sampled_frames_as_lerobot_does():
+    """Over every pixel of every frame in float32 a long recording's stats outgrew memory (bench.export
+    of a 2 GB push world): the camera's stats use lerobot's sample, evenly spaced n^0.75 of n frames
+    (100 to 10,000), and say how many in `count`; the vectors' stats still use every row."""
+    frames = np.random.default_rng(0).integers(0, 256, size=(1000, 3, 2, 2), dtype=np.uint8)
+    stats = lerobot_format.all_stats({"action": np.ones((1000, 2), np.float32)}, frames, "observation.image")
+    sampled = frames[np.round(np.linspace(0, 999, 177)).astype(int)].astype(np.float32) / 255  # int(1000^0.75) = 177
+    assert stats["observation.image"]["count"] == [177] and stats["action"]["count"] == [1000]
+    np.testing.assert_allclose(np.array(stats["observation.image"]["mean"]).ravel(), sampled.mean(axis=(0, 2, 3)), rtol=1e-6)
+    few = lerobot_format.all_stats({}, frames[:60], "observation.image")
+    assert few["observation.image"]["count"] == [60]  # fewer than 100: all of them
+
+
 def test_the_round_trip_keeps_actions_exactly_and_frames_within_the_codec(exported):
     """Read back on the world's own splits: the same windows, the actions bit for bit, the push
     world's colour frames within 3/255 (8-bit quantisation, then RGB to YUV 4:4:4 and back), the

@@ -89,7 +89,7 @@ def locked(cache_dir: str | os.PathLike, name: str):
         lock.release()
 
 
-def _write_atomic(path: Path, payload: bytes) -> None:
+def write_atomic(path: Path, payload: bytes) -> None:
     """Write `payload` to `path` so that readers see either the old file or the whole new one."""
     descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -122,8 +122,8 @@ def save(cache_dir: str | os.PathLike, name: str, tensors: Mapping[str, torch.Te
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     (folder / f"{name}.json").unlink(missing_ok=True)  # until the new one is written, the entry reads as incomplete
-    _write_atomic(folder / f"{name}.pt", payload)
-    _write_atomic(folder / f"{name}.json", json.dumps(manifest, indent=2).encode())
+    write_atomic(folder / f"{name}.pt", payload)
+    write_atomic(folder / f"{name}.json", json.dumps(manifest, indent=2).encode())
     return manifest
 
 

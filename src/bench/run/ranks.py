@@ -83,7 +83,9 @@ def torchrun_token(master_addr: str, master_port: str, restart: str) -> str:
     MASTER_ADDR:MASTER_PORT that init_process_group joins too), every rank reads it back: one per
     launch, and per restart of it (TORCHELASTIC_RESTART_COUNT). Drawn once per process and launch."""
     run_id = os.environ["TORCHELASTIC_RUN_ID"]
-    if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") != "True":
+    if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") != "True":  # TORCH_DISABLE_SHARE_RDZV_TCP_STORE=1: no store to share
+        if os.environ.get(LAUNCH):
+            return os.environ[LAUNCH]
         if run_id == "none":
             raise ConfigError(
                 f"rank {rank()}: torchrun gives this launch no name (TORCHELASTIC_RUN_ID=none, no agent store): "

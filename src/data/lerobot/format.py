@@ -218,9 +218,11 @@ def feature_stats(values: np.ndarray) -> dict:
 
 
 def all_stats(columns: dict[str, np.ndarray], frames: np.ndarray, camera: str) -> dict[str, dict]:
-    """feature_stats of every feature: the vectors, the default scalars and the camera (in 0..1)."""
-    stats = {key: feature_stats(value) for key, value in columns.items()}
-    return stats | {camera: feature_stats(frames.astype(np.float32) / 255)}
+    """feature_stats of every feature: the vectors, the default scalars and the camera (in 0..1) on
+    frames sampled as lerobot's compute_stats does (evenly spaced, n^0.75 of n, 100 to 10,000; its
+    count), where every pixel of a long recording in float32 outgrew memory."""
+    sampled = np.round(np.linspace(0, len(frames) - 1, max(min(100, len(frames)), min(int(len(frames) ** 0.75), 10_000)))).astype(int)
+    return {key: feature_stats(value) for key, value in columns.items()} | {camera: feature_stats(frames[sampled].astype(np.float32) / 255)}
 
 
 def write(

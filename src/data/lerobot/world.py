@@ -14,8 +14,10 @@ values). Recorded data has no counterfactual futures: no cf_* keys, so no cf met
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
+import json
 import logging
 import time
 from collections.abc import Mapping
@@ -32,15 +34,44 @@ from data.lerobot.format import DEFAULT_FEATURES, check_frames, decode_camera, o
 log = logging.getLogger(__name__)
 
 
+def dataset_files(root: Path) -> list[Path]:
+    return sorted(p for p in root.rglob("*") if p.is_file() and not p.name.startswith("."))
+
+
 def folder_hash(root: Path) -> str:
     """Hash of the dataset's files (names and bytes): a changed or re-recorded dataset misses old caches."""
     digest = hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*") if p.is_file() and not p.name.startswith(".")):
+    for path in dataset_files(root):
         digest.update(str(path.relative_to(root)).encode())
         with path.open("rb") as handle:
             while block := handle.read(1 << 20):
                 digest.update(block)
     return digest.hexdigest()[:16]
+
+
+def fingerprint(root: Path) -> str:
+    """What identifies the dataset's files without reading them: each one's name, size and
+    modification time (in ns), as make and rsync judge a file changed."""
+    digest = hashlib.sha256()
+    for path in dataset_files(root):
+        stat = path.stat()
+        digest.update(f"{path.relative_to(root)}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
+    return digest.hexdigest()[:16]
+
+
+def content_hash(root: Path, cache_dir: str) -> str:
+    """folder_hash of the dataset, computed once per fingerprint of its files and kept beside the
+    cache (cache_dir/lerobot-content-FINGERPRINT.json): every later run and sweep job reads the
+    files' sizes and times, not their bytes (several GB were minutes of hashing per process). A
+    touched but unchanged file hashes again once, to the same content and so the same cache."""
+    note = Path(cache_dir) / f"lerobot-content-{fingerprint(root)}.json"
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        return json.loads(note.read_text())["content"]
+    content = folder_hash(root)
+    with contextlib.suppress(OSError):  # a cache folder that cannot be written: hash again next time
+        note.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_atomic(note, json.dumps({"root": str(root.resolve()), "content": content}).encode())
+    return content
 
 
 def episode_ranges(text: str, count: int) -> list[int]:
@@ -141,7 +172,7 @@ class LeRobotDataModule(SequenceDataModule):
 
     @functools.cached_property
     def content_hash(self) -> str:
-        return folder_hash(self.recording.root)
+        return content_hash(self.recording.root, self.cache_dir)
 
     def cache_settings(self) -> dict:
         return {
