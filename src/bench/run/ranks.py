@@ -28,6 +28,7 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 
 from bench.errors import ConfigError
+from data import cache
 
 log = logging.getLogger("bench")
 
@@ -118,9 +119,7 @@ def publish(checkpoints: Path, run_id: str | None, resume: Path | None, waiting:
     plan = {"token": launch_token(), "waiting": True} if waiting else {"token": launch_token(), "run_id": run_id, "resume": str(resume) if resume else None}
     path = plan_file(checkpoints)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(f".{os.getpid()}.tmp")
-    partial.write_text(json.dumps(plan))
-    os.replace(partial, path)
+    cache.write_atomic(path, json.dumps(plan).encode())
 
 
 def withdraw(checkpoints: Path) -> None:
@@ -140,10 +139,10 @@ def await_plan(checkpoints: Path, poll_s: float = 0.2) -> dict:
     while True:
         with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
             plan = json.loads(path.read_text())
-            if plan["token"] == token and not plan.get("waiting"):
-                return plan
             if plan["token"] == token:
-                deadline = math.inf
+                if not plan.get("waiting"):
+                    return plan
+                deadline = math.inf  # rank zero is there, waiting for the configuration's lock
         if time.monotonic() > deadline:
             raise ConfigError(
                 f"rank {rank()} waited {wait_s():.0f} s for rank 0's plan for config_hash {checkpoints.name} (launch {token}) in {path}: "

@@ -62,7 +62,7 @@ def fingerprint(root: Path) -> str:
 def content_hash(root: Path, cache_dir: str) -> str:
     """folder_hash of the dataset, computed once per fingerprint of its files and kept beside the
     cache (cache_dir/lerobot-content-FINGERPRINT.json): every later run and sweep job reads the
-    files' sizes and times, not their bytes (several GB were minutes of hashing per process). A
+    files' sizes and times, not their bytes (a 2 GB recording: 2-6 s of hashing per process). A
     touched but unchanged file hashes again once, to the same content and so the same cache."""
     note = Path(cache_dir) / f"lerobot-content-{fingerprint(root)}.json"
     with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
