@@ -14,7 +14,7 @@ MAX_MODULES = 11  # per folder, __init__.py included
 # The rooms of bench/ in the README's order (Layout): each imports only rooms before it (and data, models).
 ROOMS = [
     "bench.errors", "bench.quiet", "bench.config", "bench.tracking", "bench.run", "bench.report", "bench.sweep", "bench.evaluate",
-    "bench.control", "bench.export", "bench.perf", "bench.__main__",
+    "bench.extend", "bench.control", "bench.export", "bench.perf", "bench.__main__",
 ]  # fmt: skip
 
 

@@ -102,13 +102,13 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     return scalars
 
 
-def run_command(prog: str, doc: str, action, run_help: str, metavar: str, overrides_help: str, argv: list[str] | None) -> None:
-    """The command line of a command on a logged model (bench.evaluate, bench.control):
-    `action(run_id, overrides, uri)`, bad input as one line and exit code 2."""
+def run_command(prog: str, doc: str, action, run_help: str, metavar: str, overrides_help: str, argv: list[str] | None, target: str = "RUN_ID") -> None:
+    """The command line of a command on a logged run (bench.evaluate, bench.control) or sweep
+    (bench.extend, target="SWEEP"): `action(target, overrides, uri)`, bad input as one line and exit code 2."""
     parser = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run_id", metavar="RUN_ID", help=run_help)
+    parser.add_argument("run_id", metavar=target, help=run_help)
     parser.add_argument("overrides", nargs="*", metavar=metavar, help=overrides_help)
-    parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"), help="the tracking store holding the run")
+    parser.add_argument("--tracking-uri", default=os.environ.get("MLFLOW_TRACKING_URI", "sqlite:///mlflow.db"), help=f"the tracking store holding the {target.lower().replace('_id', '')}")
     args = parser.parse_args(argv)
     quiet.install()
     try:

@@ -208,14 +208,19 @@ def improves(loss: float, best: float, min_delta: float) -> bool:
     return loss < best - min_delta * abs(best)
 
 
-def waits(losses, min_delta: float) -> list[int]:
-    """After each validation (in order), how many in a row have not improved on the best so far:
-    the count the rule of bench.run.callbacks.PlateauStopping keeps."""
-    best, waited, counts = math.inf, 0, []
+def replay(losses, min_delta: float) -> list[tuple[float, int]]:
+    """After each validation (in order), the best so far and how many in a row have not improved on
+    it: the state the rule of bench.run.callbacks.PlateauStopping keeps."""
+    best, waited, states = math.inf, 0, []
     for loss in losses:
         best, waited = (loss, 0) if best == math.inf or improves(loss, best, min_delta) else (best, waited + 1)
-        counts.append(waited)
-    return counts
+        states.append((best, waited))
+    return states
+
+
+def waits(losses, min_delta: float) -> list[int]:
+    """After each validation, how many in a row have not improved on the best so far (replay)."""
+    return [waited for _, waited in replay(losses, min_delta)]
 
 
 def plateau_at(losses, patience: int, min_delta: float) -> int | None:
