@@ -1,5 +1,6 @@
-"""The documents a user reads hold up: every relative link and file path in the README and docs/
-resolves, and docs/contract.md names every key the configs compose."""
+"""The documents a user reads hold up: every relative link and file path in the README, docs/ and
+reports/README.md resolves, the README stays a front door (README_LINES), and docs/contract.md
+names every key the configs compose."""
 
 from __future__ import annotations
 
@@ -13,7 +14,10 @@ from omegaconf import OmegaConf
 from bench.config.paths import config_dir
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCUMENTS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCUMENTS = [ROOT / "README.md", ROOT / "reports" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+# The README says what the harness is, how to set it up and run it, and what it shows; the rest is
+# in docs/, one page per subject, each linked from it.
+README_LINES = 300
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 # A path in backticks under one of the repository's own folders, e.g. `conf/trainer/default.yaml`
 # (not a placeholder such as `reports/<sweep_id>/` or `reports/perf/NAME.json`, nor a glob).
@@ -43,6 +47,13 @@ def test_every_relative_link_and_path_resolves(document):
         if not re.search(r"[A-Z]{2,}", reference) and not (ROOT / reference).exists():  # NAME, ID: a placeholder
             broken.append(f"path `{reference}` does not exist")
     assert not broken, "\n".join(broken)
+
+
+def test_the_readme_is_a_front_door():
+    lines = (ROOT / "README.md").read_text().count("\n")
+    assert lines <= README_LINES, f"README.md has {lines} lines: move a subject's details to its page under docs/"
+    linked = set(re.findall(r"\]\(docs/([\w.]+\.md)\)", (ROOT / "README.md").read_text()))
+    assert linked == {path.name for path in (ROOT / "docs").glob("*.md")}, "every page of docs/ is linked from the README"
 
 
 def composed_keys() -> set[str]:

@@ -1,4 +1,4 @@
-"""The floor plan (README, Layout): the import graph of src/ (bench.tracking.imports, which
+"""The floor plan (docs/layout.md): the import graph of src/ (bench.tracking.imports, which
 code_version also reads) has no cycle, between modules or between the rooms of bench/, and no
 module or folder outgrows what a reader holds in their head."""
 
@@ -11,7 +11,7 @@ from bench.tracking.imports import closure, import_graph
 SRC = Path(__file__).resolve().parents[1] / "src"
 MAX_LINES = 330  # "a file past ~300 lines wants splitting along its seams"
 MAX_MODULES = 11  # per folder, __init__.py included
-# The rooms of bench/ in the README's order (Layout): each imports only rooms before it (and data, models).
+# The rooms of bench/ in docs/layout.md's order: each imports only rooms before it (and data, models).
 ROOMS = [
     "bench.errors", "bench.quiet", "bench.config", "bench.tracking", "bench.run", "bench.report", "bench.sweep", "bench.evaluate",
     "bench.extend", "bench.control", "bench.export", "bench.perf", "bench.__main__",
@@ -84,7 +84,7 @@ def test_each_room_imports_only_rooms_before_it():
             mine = ROOMS.index(room(module))
             later |= {(module, target) for target in targets if target.startswith("bench.") and ROOMS.index(room(target)) > mine}
     assert later == set()
-    assert {room(module) for module in import_graph(SRC) if module.startswith("bench.")} == set(ROOMS), "a new room gets its place in ROOMS and the README"
+    assert {room(module) for module in import_graph(SRC) if module.startswith("bench.")} == set(ROOMS), "a new room gets its place in ROOMS and docs/layout.md"
 
 
 def test_models_and_worlds_stay_apart():

@@ -151,7 +151,7 @@ def test_closed_loop_modes_feed_the_prediction_they_name(mode, fed):
     torch.testing.assert_close(open_loop, closed, rtol=0, atol=1e-6)
     layer0 = errors[:, context:, 0]
     assert (layer0 == 0).all() if mode == "zero_error" else (layer0 > 0).all()
-    assert model.closed_loop == "zero_error"  # the default (README: Closed loop)
+    assert model.closed_loop == "zero_error"  # the default (docs/evaluation.md: Closed loop)
 
 
 @pytest.mark.parametrize("name", ["convlstm", "predrnn", "predrnn_action", "simvp", "simvp_action"])

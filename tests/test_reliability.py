@@ -108,7 +108,7 @@ def test_two_sweeps_at_once_into_one_new_database(workdir):
     timeout plus retry_locked), and each configuration is trained once: the job of the other
     sweep waits for it (app.config_lock) and is skipped with the usual line."""
     quick = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
-    args = ["-m", "model=copylast,prednet", "seed=0", *quick]  # basic launcher: one process a sweep (joblib: the demo in README)
+    args = ["-m", "model=copylast,prednet", "seed=0", *quick]  # basic launcher: one process a sweep (joblib: the demo in docs/sweeps.md)
     command = [sys.executable, "-m", "bench", *args]
     sweeps = [subprocess.Popen(command, cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
     outputs = [process.communicate(timeout=300) for process in sweeps]

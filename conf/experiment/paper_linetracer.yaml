@@ -8,7 +8,7 @@
 # Not stated, chosen: PyBullet instead of V-REP (conf/data/linetracer.yaml); PredNet's loss (error_power
 # 1, see paper_minimal.yaml); Adam; batch 32; 10-frame windows; channels doubling per layer
 # (16, 32); 2 generative units, as in the minimal world.
-# Cost here: README "Paper presets". A slice: python -m bench +experiment=paper_linetracer trainer.max_steps=1000
+# Cost here: docs/sweeps.md, "Paper presets". A slice: python -m bench +experiment=paper_linetracer trainer.max_steps=1000
 #   python -m bench -m +experiment=paper_linetracer seed=0,1,2
 defaults:
   - override /data: linetracer

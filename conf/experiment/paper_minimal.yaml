@@ -9,7 +9,7 @@
 # error_power 2 is this project's deviation, which learns sparse frames faster); Adam (PredNet's
 # optimizer); batch 32, 10-frame sequences, i.i.d. random actions and the channel counts of
 # conf/model/ (the paper gives none); validation once per epoch of 64 steps, as every run.
-# Cost here: README "Paper presets". A slice: python -m bench +experiment=paper_minimal trainer.max_steps=1000
+# Cost here: docs/sweeps.md, "Paper presets". A slice: python -m bench +experiment=paper_minimal trainer.max_steps=1000
 #   python -m bench -m +experiment=paper_minimal seed=0,1,2
 defaults:
   - override /data: minimal

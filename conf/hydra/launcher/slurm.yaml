@@ -12,7 +12,7 @@ defaults:
 
 timeout_min: 60          # wall-clock limit per job
 nodes: 1
-tasks_per_node: 1        # N with trainer.strategy=ddp trainer.devices=N: one run trained by N tasks (README)
+tasks_per_node: 1        # N with trainer.strategy=ddp trainer.devices=N: one run trained by N tasks (docs/clusters.md)
 cpus_per_task: 4         # torch threads follow it (OMP_NUM_THREADS in setup); `threads=N` overrides
 mem_gb: 8
 gpus_per_node: 0         # set 1 together with trainer.accelerator=gpu

@@ -2,7 +2,7 @@
 
 Prints a table and writes `reports/perf/perf.json` and `reports/perf/perf.md`. Sections:
 
-0. `port` (with `--port DIR`, a checkout of zcrwind/PredNet_pytorch with NOTES.md's CPU patches):
+0. `port` (with `--port DIR`, a checkout of zcrwind/PredNet_pytorch with the CPU patches of docs/performance.md):
    PredNet at the port's config against the port, a step of each in turn in this process;
 1. `steps`: training-step throughput (forward + backward + Adam step, sequences/s) of every
    trainable model at four sizes (workloads.SIZES: the port's minimal config, the harness

@@ -42,7 +42,7 @@ def parse(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--matmul-samples", type=int, default=3, help="matmul products in each gap between timed steps (workloads.Peak)")
     parser.add_argument("--batch", type=int, help="batch size at every size (default per size: 32, 32, 8, 4)")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's, all cores)")
-    parser.add_argument("--port", metavar="DIR", help="a checkout of zcrwind/PredNet_pytorch (NOTES.md's CPU patches): time it against PredNet, steps in turn")
+    parser.add_argument("--port", metavar="DIR", help="a checkout of zcrwind/PredNet_pytorch (the CPU patches of docs/performance.md): time it against PredNet, steps in turn")
     parser.add_argument("--concurrency", default="1,2,4", help="counts of runs started together (concurrency section)")
     parser.add_argument("--concurrency-fixed", action="store_true", help="also time each count with every run at torch's default threads (no sharing)")
     parser.add_argument("--child", help=argparse.SUPPRESS)

@@ -1,7 +1,7 @@
 """The port side by side: zcrwind/PredNet_pytorch's training step and bench's PredNet at the port's
 config, alternating in this process, so that both see the same moments of a machine whose speed
 wanders by 1.5x between minutes. The port is read from a folder given on the command line
-(`--port DIR`, a checkout with the four CPU patches of ../shared/NOTES.md); none of its code is
+(`--port DIR`, a checkout with the four CPU patches of docs/performance.md); none of its code is
 part of this repository."""
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ decoding settings), so a second run starts in seconds. Splits are whole episodes
 `seq_len` frames, `frame_stride` recorded frames apart, start every `stride` of them and never
 cross an episode's end.
 
-Time alignment (SPEC.md): row t of a LeRobotDataset holds the observation at t and the action
+Time alignment (docs/contract.md): row t of a LeRobotDataset holds the observation at t and the action
 commanded after it, so a_t yields x_{t+1} as in every world. With `frame_stride` k > 1 the step
 from x_t to x_{t+k} was made by a_t .. a_{t+k-1}, which the window's action concatenates (k * A
 values). Recorded data has no counterfactual futures: no cf_* keys, so no cf metrics.

@@ -2,7 +2,7 @@
 
 policy.py drives it (the pushing policy, the episodes and their counterfactual probes), and
 world.py is the datamodule. Everything here is what an episode's frames are made of; the constants
-are named in the README (e.g. scene.MOVED, scene.JOINT_FORCE).
+are named in docs/worlds.md (e.g. scene.MOVED, scene.JOINT_FORCE).
 """
 
 from __future__ import annotations
