@@ -87,6 +87,37 @@ def test_runs_under_other_tmpdirs_count_each_other(tmp_path):
     assert cores.FOLDER.stat().st_mode & 0o1777 == 0o1777  # every user may add a slot, only its owner remove it
 
 
+def test_runs_of_another_user_count_each_other(tmp_path):
+    """Another user's run (uid 12345) adds its slot to the machine's folder, which this user's runs
+    count, and it counts theirs: a slot folder per user saw none of them. The child imports what
+    bench.run.cores needs as root (this interpreter may live where only root reads, as under
+    /root/.pyenv), becomes the other user, and only then imports bench.run.cores, so its slot
+    folder is chosen, and its slot made, locked and counted, as that user."""
+    if os.geteuid() != 0:
+        pytest.skip("becoming another user needs root (CI runs the suite as root)")
+    code = (
+        "import contextlib, fcntl, logging, os, stat, time, uuid, pathlib, lightning, torch, bench.errors; "
+        "os.setgroups([]); os.setgid(12345); os.setuid(12345); "
+        "from bench.run.cores import FOLDER, SharedCores; held = SharedCores(None).__enter__(); "
+        "print(FOLDER, held.path.name, held.runs, flush=True); time.sleep(60)"
+    )
+    tmp_path.chmod(0o777)  # the other user's TMPDIR
+    with SharedCores(None) as mine:
+        child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "TMPDIR": str(tmp_path)})
+        try:
+            line = child.stdout.readline().split()
+            assert len(line) == 3, child.stderr.read()[-2000:]
+            folder, theirs, counted = line
+            assert folder == str(cores.FOLDER) and (cores.FOLDER / theirs).stat().st_uid == 12345  # one folder, their slot in it
+            assert int(counted) >= 2  # theirs and this test's at least (other bench runs on the machine count too)
+            mine.checked = 0.0
+            mine.recount()
+            assert mine.runs >= 2
+        finally:
+            child.kill()
+            child.wait()
+
+
 def test_a_slot_folder_that_cannot_count_the_machine_is_refused(tmp_path, monkeypatch):
     """On a network filesystem flock is emulated per process (a run could remove its own slot), and
     a folder of another user's without the sticky bit lets that user remove everyone's: one line each."""

@@ -403,6 +403,33 @@ def test_a_report_is_rebuilt_from_its_own_files(store, tmp_path):
     assert (again / "runs.csv").read_bytes() == (first / "runs.csv").read_bytes()  # its own files, written again as read
 
 
+def test_each_contrast_is_set_beside_the_same_contrast_of_another_report(store, tmp_path, capsys):
+    """--against DIR (the same study under a looser stopping rule, say): per contrast both ratios,
+    the other's CI, both verdicts; a verdict that moved and a ratio outside the other's CI are
+    named, and the rest counted."""
+    uri, _, _, _ = store
+    first = report.write_report(uri, "s1", tmp_path / "stricter")
+    table = pd.read_csv(first / "contrasts.csv")
+    looser = table.copy()
+    moved = (looser.A == "num_gu=10") & (looser.B == "num_gu=2") & (looser.metric == "test/mse")  # no difference here, "higher" there
+    looser.loc[moved, "holm"] = 0.001
+    outside = (looser.A == "num_gu=1") & (looser.B == "num_gu=2") & (looser.metric == "test/mse")  # its interval there misses the ratio here
+    looser.loc[outside, ["low", "high"]] = [10.0, 20.0]
+    (tmp_path / "looser").mkdir()
+    looser.to_csv(tmp_path / "looser" / "contrasts.csv", index=False)
+    assert report.main(["--from", str(first), "--against", str(tmp_path / "looser"), "--out", str(tmp_path / "compared")]) == 0
+    folder = tmp_path / "compared" / "s1"
+    compared = pd.read_csv(folder / "against.csv").set_index(["A", "B", "metric"])
+    assert len(compared) == len(table) and compared.verdict_held.sum() == len(table) - 1 and compared.inside_other_ci.sum() == len(table) - 1
+    assert not compared.loc[("num_gu=10", "num_gu=2", "test/mse"), "verdict_held"] and compared.loc[("num_gu=10", "num_gu=2", "test/mse"), "inside_other_ci"]
+    assert not compared.loc[("num_gu=1", "num_gu=2", "test/mse"), "inside_other_ci"] and compared.loc[("num_gu=1", "num_gu=2", "test/mse"), "verdict_held"]
+    markdown = (folder / "report.md").read_text()
+    assert "## Against looser" in markdown and f"{len(table) - 1} of {len(table)} contrasts keep the verdict they have in `looser`" in markdown
+    assert "no difference shown here, **num_gu=10 higher** there" in markdown and f"--against {tmp_path / 'looser'}" in markdown
+    assert report.main(["--from", str(first), "--against", str(tmp_path), "--out", str(tmp_path / "refused")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --against {tmp_path}: no contrasts.csv there")
+
+
 def test_parts_of_one_study_merge_and_parts_of_other_code_do_not(tmp_path, capsys):
     """Two parts of one study (seeds 0-2 in one sweep, 3-4 in another, one code_version) merge into
     the report of all five seeds; a part of other code is refused in one line."""

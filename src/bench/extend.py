@@ -34,7 +34,7 @@ from bench.errors import ConfigError
 from bench.evaluate import run_command
 from bench.report.stats import replay
 from bench.tracking import selection
-from bench.tracking.provenance import code_version, run_modules
+from bench.tracking.provenance import code_version, run_modules, source_tags
 from bench.tracking.store import RetryingClient, latest_run, log_config
 from data.cache import write_atomic
 
@@ -111,7 +111,8 @@ def continue_run(client: RetryingClient, run, overrides: list[str]) -> str:
 
     skipped = {*ENDED_TAGS, *SWEEP_TAGS}
     tags = {key: value for key, value in run.data.tags.items() if key not in skipped}
-    tags |= {"config_hash": new_hash, "extends_run": old_id, "extends_step": run.data.tags.get("stopped_step", str(checkpoint["global_step"]))}
+    # this checkout's commit and source (the code_version is the old run's, checked above): the commit that trains it on
+    tags |= source_tags(run_modules(cfg)) | {"config_hash": new_hash, "extends_run": old_id, "extends_step": run.data.tags.get("stopped_step", str(checkpoint["global_step"]))}
     new_id = client.create_run(run.info.experiment_id, run_name=run.info.run_name, tags=tags).info.run_id
     log_config(client, new_id, cfg)
     logged = {key for key in client.get_run(new_id).data.params}

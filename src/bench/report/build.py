@@ -33,12 +33,12 @@ import pandas as pd
 from bench.report import files, plots as report_plots
 from bench.report.render import to_html, to_markdown
 from bench.report.sections import (
-    CLOSED_LOOP_NOTE, CURVES_NOTE, DEVIATIONS_NOTE, HEADLINE_NOTE, LEARNING_NOTE, RESULTS_NOTE, SUCCESS_NOTE,
+    AGAINST_NOTE, CLOSED_LOOP_NOTE, CURVES_NOTE, DEVIATIONS_NOTE, HEADLINE_NOTE, LEARNING_NOTE, RESULTS_NOTE, SUCCESS_NOTE,
     code_state, contrasts_note, deviations, failures, fixed, following_seed, overview, portable, swept_values,
 )  # fmt: skip
 from bench.report.tables import MODE_CURVES, closed_loop_table, counted, per_run, per_seed_baseline, results
 from bench.report.verdicts import (
-    HEADLINE, blind_planners, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines,
+    HEADLINE, against, against_lines, against_table, blind_planners, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines,
     unscored,
 )  # fmt: skip
 from bench.tracking.selection import EPISODE_FIELDS, EPISODES_ARTIFACT, Selection, column, labels, select_runs, settings_of, swept_keys
@@ -53,20 +53,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--require-clean", action="store_true", help="refuse unless every run comes from one commit with no uncommitted code or config (how the committed reports are made)")
     parser.add_argument("--require-converged", action="store_true", help="refuse if a trained run ended on its budget (or time limit) still improving")
     parser.add_argument("--contrast", action="append", metavar="'A / B'", help="a contrast to score instead of the declared ones (repeatable; e.g. 'afa / prednet', '* / copy-last')")
+    parser.add_argument("--against", metavar="DIR", help="set each contrast beside the same contrast of the report in DIR (the same study under another stopping rule)")
     parser.add_argument("--plan", action="append", metavar="K=V", help="show the control runs of this plan (repeatable, e.g. split=val); default: the plan of most of the runs' control runs")
     args = parser.parse_args(argv)
     try:
         if args.parts:
             if args.plan:
                 raise LookupError("--plan chooses among the control runs in MLflow: a report's own files hold one plan's (rebuild from MLflow to choose another)")
-            folder = rebuild(args.parts, args.target, args.out, args.require_clean, args.require_converged, args.contrast)
+            folder = rebuild(args.parts, args.target, args.out, args.require_clean, args.require_converged, args.contrast, args.against)
         else:
             if not args.target:
                 raise LookupError("name a sweep id, preset or experiment, or give --from DIR")
             database = args.tracking_uri.removeprefix("sqlite:///")
             if args.tracking_uri.startswith("sqlite:///") and not Path(database).is_file():  # MLflow would create an empty one
                 raise LookupError(f"--tracking-uri={args.tracking_uri}: no MLflow database at {Path(database).resolve()}")
-            folder = write_report(args.tracking_uri, args.target, args.out, args.require_clean, args.require_converged, args.contrast, args.plan)
+            folder = write_report(args.tracking_uri, args.target, args.out, args.require_clean, args.require_converged, args.contrast, args.plan, args.against)
     except LookupError as error:
         print(f"error: {error.args[0]}", file=sys.stderr)
         return 2
@@ -76,12 +77,12 @@ def main(argv: list[str] | None = None) -> int:
 
 def write_report(
     uri: str, target: str, reports_dir: str | Path = "reports", require_clean: bool = False, require_converged: bool = False,
-    contrasts: list[str] | None = None, plan: list[str] | None = None,
+    contrasts: list[str] | None = None, plan: list[str] | None = None, against: str | None = None,
 ) -> Path:
     """Write the report of `target` to reports_dir/target/ (and to its parent run); returns the folder.
     With `require_clean`, raise LookupError unless all runs come from one clean commit; with
     `require_converged`, unless every trained run stopped on a plateau; `plan` (plan.K=V or K=V)
-    chooses the control runs shown."""
+    chooses the control runs shown; `against` (a report's folder) sets each contrast beside its own."""
     from mlflow.tracking import MlflowClient
 
     from bench.config.identity import redact  # lazily: it imports lightning
@@ -93,25 +94,26 @@ def write_report(
     histories = curves(client, selection.runs[selection.runs.status == "FINISHED"])
     flags = "".join(f" --plan {spec}" for spec in plan)
     folder = write(selection, histories, control_episodes(client, selection.runs), reports_dir, f"{target} --tracking-uri {selection.uri}", flags,
-                   require_clean, require_converged, contrasts)  # fmt: skip
+                   require_clean, require_converged, contrasts, against)  # fmt: skip
     if selection.parent_id:
         client.log_artifacts(selection.parent_id, str(folder), artifact_path="report")
     return folder
 
 
 def rebuild(parts: list[str], name: str | None, reports_dir: str | Path = "reports", require_clean: bool = False, require_converged: bool = False,
-            contrasts: list[str] | None = None) -> Path:  # fmt: skip
+            contrasts: list[str] | None = None, against: str | None = None) -> Path:  # fmt: skip
     """The report of the reports in `parts` written again from their own files (report/files.py),
     merged where there are several; returns its folder."""
     selection, histories, episodes = files.load([Path(part) for part in parts], name)
     source = f"{selection.name} --from {' '.join(parts)}" if name else f"--from {' '.join(parts)}"
-    return write(selection, histories, episodes, reports_dir, source, "", require_clean, require_converged, contrasts)
+    return write(selection, histories, episodes, reports_dir, source, "", require_clean, require_converged, contrasts, against)
 
 
 def write(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame, reports_dir: str | Path, source: str, flags: str,
-          require_clean: bool, require_converged: bool, contrasts: list[str] | None) -> Path:  # fmt: skip
+          require_clean: bool, require_converged: bool, contrasts: list[str] | None, against: str | None = None) -> Path:  # fmt: skip
     """The report's checks, then its folder reports_dir/NAME/: tables, plots, report.md and .html, and
-    the files it is computed from. `source` and `flags` make the command written in its header."""
+    the files it is computed from. `source` and `flags` make the command written in its header;
+    `against` is another report's folder whose contrasts this one's are set beside."""
     target = selection.name
     clean, code = code_state(selection.runs)
     if require_clean and not clean:
@@ -126,11 +128,12 @@ def write(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame,
         )
     selection.contrasts = contrasts or selection.contrasts
     flags = (" --require-clean" if require_clean else "") + (" --require-converged" if require_converged else "") + flags
-    flags += "".join(f" --contrast '{spec}'" for spec in contrasts or [])
+    flags += "".join(f" --contrast '{spec}'" for spec in contrasts or []) + (f" --against {against}" if against else "")
+    other = read_contrasts(against) if against else None
     selection.rebuilt_by = f"python -m bench.report {source}" + flags
     folder = Path(reports_dir) / re.sub(r"[^\w.-]", "_", target)
     folder.mkdir(parents=True, exist_ok=True)
-    blocks, tables = build(selection, histories, episodes, folder)
+    blocks, tables = build(selection, histories, episodes, folder, other)
     for name, table in tables.items():
         table.to_csv(folder / f"{name}.csv", index=False)
     files.save(folder, replace(selection, runs=saved), histories, selection.uri)
@@ -139,8 +142,17 @@ def write(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame,
     return folder
 
 
-def build(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame, folder: Path) -> tuple[list, dict[str, pd.DataFrame]]:
-    """The report's blocks (see to_markdown) and its tables by file name; writes the plots into `folder`."""
+def read_contrasts(folder: str) -> tuple[str, pd.DataFrame]:
+    """(the report's name, its contrasts.csv), for --against; LookupError if it has none."""
+    path = Path(folder) / "contrasts.csv"
+    if not path.is_file():
+        raise LookupError(f"--against {folder}: no contrasts.csv there; name the folder of a report of the same study")
+    return Path(folder).name, pd.read_csv(path)
+
+
+def build(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame, folder: Path, other: tuple[str, pd.DataFrame] | None = None) -> tuple[list, dict[str, pd.DataFrame]]:
+    """The report's blocks (see to_markdown) and its tables by file name; writes the plots into
+    `folder`. `other`: (name, contrasts) of another report, each contrast set beside this one's."""
     runs = selection.runs
     if runs.empty:
         raise LookupError(f"{selection.name!r} has no runs")
@@ -155,6 +167,7 @@ def build(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame,
     pairs, unmatched = expand(selection.contrasts, order, finished)
     episodes = episodes.merge(finished[["run_id", "configuration"]], on="run_id")[["configuration", *episodes.columns]] if len(episodes) else episodes
     scored, successes = contrasts(finished, pairs), success_contrasts(finished, pairs, episodes)
+    compared = against(scored, other[1]) if other is not None and len(scored) else None
 
     blocks: list = [("h1", f"Report: {selection.name}"), ("list", overview(selection, runs, finished, failed))]
     swept = [f"`{key}`: {', '.join(map(str, values))}" for key, values in swept_values(settings, runs, keys)] + following_seed(runs)
@@ -167,6 +180,8 @@ def build(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame,
         blocks += [("list", (contrast_lines(scored) or ["No contrast had a seed in common."]) + unscored(finished, pairs, scored))]
         blocks += [("list", [f"`{spec}` matched no configuration" for spec in unmatched])] if unmatched else []
         blocks += [("table", contrast_table(scored))] if len(scored) else []
+        if compared is not None:
+            blocks += [("h2", f"Against {other[0]}"), ("p", AGAINST_NOTE), ("list", against_lines(compared, other[0])), ("table", against_table(compared, other[0]))]
         ranked, blind = rank_line(summary), blind_planners(episodes)
         if len(successes) or ranked:
             lines = [line for line in (ranked, blind) if line] + success_lines(successes)
@@ -180,7 +195,7 @@ def build(selection: Selection, histories: pd.DataFrame, episodes: pd.DataFrame,
         blocks += [("h2", "Closed loop, step by step (rollout mse_h)"), ("p", CLOSED_LOOP_NOTE), ("table", closed_loop_table(histories, finished, order))]
     blocks += [("h2", "Deviations from the papers"), ("p", DEVIATIONS_NOTE), deviations(runs)]
     blocks += [("h2", "Failed runs"), failures(failed, settings, keys)]
-    tables = {"results": per_run(runs, keys), "summary": summary, "contrasts": scored}
+    tables = {"results": per_run(runs, keys), "summary": summary, "contrasts": scored} | ({"against": compared} if compared is not None else {})
     return blocks, tables | ({"control_contrasts": successes} if len(successes) else {}) | ({"control_episodes": episodes} if len(episodes) else {})
 
 

@@ -51,6 +51,11 @@ CLOSED_LOOP_NOTE = (
     "copy-last repeats the last true frame. Geometric mean and 95% CI over seeds; where some seed's error is exactly 0 (a "
     "perfect prediction, which has no log), the arithmetic mean and its t interval cut at 0, marked ᵃ."
 )
+AGAINST_NOTE = (
+    "Each contrast beside the same contrast of another report of the same question (`--against`): the same runs trained on "
+    "under a stricter stopping rule (bench.extend), say. A verdict held where both reports say the same; a ratio inside "
+    "the other's 95% CI is one the other report could not tell from its own."
+)
 DEVIATIONS_NOTE = (
     "Where each model departs from its paper, and each world from the data it stands in for, as logged with every run "
     "(params `deviation.N`, `deviation.data.N`)."

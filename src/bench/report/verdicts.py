@@ -253,13 +253,50 @@ def contrast_lines(table: pd.DataFrame) -> list[str]:
     return lines
 
 
-def contrast_table(table: pd.DataFrame) -> pd.DataFrame:
-    def number(value: float) -> str:
-        return "—" if math.isnan(value) else "∞" if value == math.inf else f"{value:.3g}" if value >= 0.001 or value == 0 else f"{value:.1e}"
+def number(value: float) -> str:
+    """A ratio or p as the tables print it: 3 digits, ∞, or — for none."""
+    return "—" if math.isnan(value) else "∞" if value == math.inf else f"{value:.3g}" if value >= 0.001 or value == 0 else f"{value:.1e}"
 
+
+def contrast_table(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({
         "contrast": table.A + " / " + table.B, "metric": table.metric, "n": table.n, "ratio": table.ratio.map(number),
         "95% CI": [("—" if math.isnan(low) else f"{low:.3g}–{high:.3g}") for low, high in zip(table.low, table.high)],
         "p (t, log ratio)": table.p.map(number), "p (exact sign-flip)": table.p_exact.map(number), "Holm p": table.holm.map(number),
         "A lower": [f"{row.a_lower} of {row.n}{seeds_text(row)}" for row in table.itertuples()], "verdict": [verdict(row) for row in table.itertuples()],
     })  # fmt: skip
+
+
+def against(table: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
+    """Each contrast of `table` beside the same contrast (A, B, metric) of `other`, the contrasts.csv
+    of another report on the same question (the same study under another stopping rule: bench.extend):
+    both ratios, the other's 95% CI, both verdicts, whether the verdict held and whether this ratio
+    lies inside the other's interval."""
+    both = table.merge(other, on=["A", "B", "metric"], suffixes=("", "_other"))
+    theirs = both[["A", "B"]].assign(**{name: both[f"{name}_other"] for name in ("n", "ratio", "holm")})
+    verdicts, before = [verdict(row) for row in both.itertuples()], [verdict(row) for row in theirs.itertuples()]
+    inside = [low <= ratio <= high if not math.isnan(low) else ratio == old for ratio, low, high, old in zip(both.ratio, both.low_other, both.high_other, both.ratio_other)]
+    return pd.DataFrame({
+        "A": both.A, "B": both.B, "metric": both.metric, "ratio": both.ratio, "ratio_other": both.ratio_other, "low_other": both.low_other,
+        "high_other": both.high_other, "verdict": verdicts, "verdict_other": before, "verdict_held": [a == b for a, b in zip(verdicts, before)],
+        "inside_other_ci": inside,
+    })  # fmt: skip
+
+
+def against_table(compared: pd.DataFrame, name: str) -> pd.DataFrame:
+    return pd.DataFrame({
+        "contrast": compared.A + " / " + compared.B, "metric": compared.metric, "ratio": compared.ratio.map(number),
+        f"ratio in {name} (95% CI)": [f"{number(r)} ({number(lo)}–{number(hi)})" for r, lo, hi in zip(compared.ratio_other, compared.low_other, compared.high_other)],
+        "verdict": compared.verdict, f"verdict in {name}": compared.verdict_other,
+        "held": compared.verdict_held.map({True: "yes", False: "**no**"}), "inside its CI": compared.inside_other_ci.map({True: "yes", False: "**no**"}),
+    })  # fmt: skip
+
+
+def against_lines(compared: pd.DataFrame, name: str) -> list[str]:
+    """What the comparison with another report says: how many verdicts held and ratios stayed inside
+    its intervals, and each contrast that did not."""
+    held, inside = int(compared.verdict_held.sum()), int(compared.inside_other_ci.sum())
+    lines = [f"{held} of {len(compared)} contrasts keep the verdict they have in `{name}`; {inside} of {len(compared)} ratios lie inside its 95% CI."]
+    for row in compared[~compared.verdict_held | ~compared.inside_other_ci].itertuples():
+        lines.append(f"`{row.A}` / `{row.B}`, {row.metric}: ratio {row.ratio:.3g} here against {row.ratio_other:.3g} ({row.low_other:.3g}–{row.high_other:.3g}) there; {row.verdict} here, {row.verdict_other} there.")
+    return lines
