@@ -24,17 +24,20 @@ import time
 from pathlib import Path
 
 import pytest
+from mlflow.tracking import MlflowClient
 
-from conftest import JOB_QUICK, SECRET, Daemons, free_port, rest, run_cli, sweep_on_server, unavailable
+from conftest import JOB_QUICK, QUICK, SECRET, Daemons, free_port, rest, run_cli, sweep_on_server, unavailable
 
 SEARCH = os.pathsep.join([os.environ.get("PATH", ""), "/usr/sbin", "/sbin"])
 SLURM_BINARIES = ("munged", "mariadb-install-db", "mariadbd", "slurmdbd", "slurmctld", "slurmd", "sbatch", "sacct", "sacctmgr", "sinfo")
 CREDENTIALS = {"MLFLOW_TRACKING_USERNAME": "alice", "MLFLOW_TRACKING_PASSWORD": SECRET}
 ONE_THREAD = [*JOB_QUICK, "threads=1"]  # two 1-CPU jobs at once on the 2-CPU node
-# The job SLURM kills trains for 45 s of training time (Lightning's max_time, which its checkpoints
-# carry, so the resumed job trains only what is left) in epochs of one batch, each with a checkpoint:
-# at its signal, 20-50 s after it starts, it is past its first checkpoint whatever the machine's speed.
-LONG = ["trainer.max_epochs=100000", "trainer.max_time=00:00:00:45"]
+# The job SLURM kills trains for 90 s of training time (Lightning's max_time, which its checkpoints
+# carry, so the resumed job trains only what is left) in epochs of one batch, each with a checkpoint.
+# Its USR2 comes 50 s after it starts, or up to 30 s later (slurmctld checks time limits every 30 s):
+# past its first checkpoint whatever the machine's speed, and before it could end on its own (with
+# 45 s of training a job that started fast on a busy machine finished first).
+LONG = ["trainer.max_epochs=100000", "trainer.max_time=00:00:01:30"]
 
 
 def command(args: list[str], env: dict, check: bool = False) -> subprocess.CompletedProcess:
@@ -195,25 +198,56 @@ def test_slurm_job_killed_at_its_time_limit_then_a_sweep_resumes_it_into_the_ser
           f"sweep {sweep_id} {accounting(slurm, scripts[-1].parent.name)} in {again_s:.0f} s resumed it to FINISHED at step {max(steps)}")
 
 
-def test_slurm_job_of_two_tasks_trains_one_run_across_them(server, slurm, tmp_path):
-    """hydra.launcher.tasks_per_node=2: srun starts the job's two tasks, each runs the harness,
-    and Lightning's SLURM environment joins them into one DDP run (gloo on CPU). Task 1 waits for
-    task 0's plan (bench.run.ranks) and opens no run: the server holds one job run, trained by 2."""
+# The requeued job's run: 12 epochs of 2 steps of 64 sequences (each task takes 2 of QUICK's 4
+# batches), so that SLURM's SIGTERM, which submitit lets pass, and its SIGKILL KillWait (10 s) later
+# land while the first launch still trains.
+REQUEUED = [*[arg for arg in QUICK if not arg.startswith("trainer.max_epochs=")], "trainer.max_epochs=12", "threads=1"]
+DDP = ["trainer.strategy=ddp", "trainer.devices=2", "trainer.accelerator=cpu"]
+
+
+def test_a_requeued_slurm_job_of_two_tasks_resumes_on_both_into_one_run(server, slurm, tmp_path, tmp_path_factory):
+    """hydra.launcher.tasks_per_node=2: srun starts the job's two tasks, each runs the harness, and
+    Lightning's SLURM environment joins them into one DDP run (gloo on CPU); task 1 waits for task
+    0's plan (bench.run.ranks) and opens no run. `scontrol requeue` after the first checkpoint kills
+    both tasks and starts the job again with its job id and a restart count of 1: both tasks of the
+    new launch resume the one run (the old launch's plan is not theirs), which ends FINISHED with the
+    test error of the same run trained uninterrupted by Lightning's own launcher."""
     url, _ = server
     env = {**slurm, "MLFLOW_TRACKING_URI": url, **CREDENTIALS}
     args = ["-m", "tracking=server", "tracking.experiment=slurm_ddp", "model=afa", "seed=0", "hydra/launcher=slurm", "hydra.launcher.cpus_per_task=1"]
-    args += ["hydra.launcher.mem_gb=2", "hydra.launcher.tasks_per_node=2", "trainer.strategy=ddp", "trainer.devices=2", *ONE_THREAD]
-    result = run_cli(args, tmp_path, timeout=300, env=env)
-    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    args += ["hydra.launcher.mem_gb=2", "hydra.launcher.tasks_per_node=2", *DDP, *REQUEUED]
+    sweep = subprocess.Popen([sys.executable, "-m", "bench", *args], cwd=tmp_path, env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 240
+    while not list(tmp_path.glob("checkpoints/*/last.ckpt")) and time.monotonic() < deadline:
+        assert sweep.poll() is None, "the sweep ended before its job could be requeued"
+        time.sleep(0.1)
     (script,) = tmp_path.glob("multirun/*/*/.submitit/*/*_submission.sh")
+    job = script.parent.name
+    command(["scontrol", "requeue", job], slurm, check=True)
+    deadline = time.monotonic() + 60  # SLURM holds a requeued job back for about 2 minutes: let it start as soon as it is pending
+    while command(["squeue", "-h", "-j", job, "-o", "%T"], slurm).stdout.strip() != "PENDING" and time.monotonic() < deadline:
+        time.sleep(0.2)
+    command(["scontrol", "update", f"JobId={job}", "StartTime=now"], slurm, check=True)
+    stdout, stderr = sweep.communicate(timeout=400)
+    assert sweep.returncode == 0, stdout[-2000:] + stderr[-3000:]
     assert "#SBATCH --ntasks-per-node=2" in script.read_text()
-    logs = "".join(path.read_text() for path in script.parent.glob("*_log.*"))  # both tasks' (JOB_TASK_log.out/err)
-    assert "MEMBER: 2/2" in logs  # task 1 joined
-    assert "All distributed processes registered. Starting with 2 processes" in logs and logs.count("results: model=afa") == 1
-    _, (job,) = sweep_on_server(url, result.stdout, expected=1, experiment="slurm_ddp")
-    tags = {tag["key"]: tag["value"] for tag in job["data"]["tags"]}
-    assert job["info"]["status"] == "FINISHED" and tags["train_processes"] == "2"
-    print(f"\nslurm: job {accounting(slurm, script.parent.name)} of 2 tasks trained run {job['info']['run_id']}")
+    assert "Restarts=1" in command(["scontrol", "show", "job", job], slurm).stdout
+    logs = "".join(path.read_text() for path in script.parent.glob("*_log.*"))  # both tasks' (JOB_TASK_log.out/err), both launches
+    assert "MEMBER: 2/2" in logs and "All distributed processes registered. Starting with 2 processes" in logs
+    assert "resuming MLflow run" in logs and logs.count("results: model=afa") == 1
+    _, (run,) = sweep_on_server(url, stdout, expected=1, experiment="slurm_ddp")
+    tags = {tag["key"]: tag["value"] for tag in run["data"]["tags"]}
+    assert run["info"]["status"] == "FINISHED" and tags["train_processes"] == "2"
+
+    alone_dir = tmp_path_factory.mktemp("uninterrupted")
+    alone = subprocess.run([sys.executable, "-m", "bench", "model=afa", "seed=0", *DDP, *REQUEUED], cwd=alone_dir, capture_output=True, text=True, timeout=300)
+    assert alone.returncode == 0, alone.stderr[-3000:]
+    (reference,) = MlflowClient(tracking_uri=f"sqlite:///{alone_dir / 'mlflow.db'}").search_runs(["1"])
+    metrics = {metric["key"]: metric["value"] for metric in run["data"]["metrics"]}
+    assert tags["stopped_step"] == reference.data.tags["stopped_step"]
+    assert metrics["test/mse"] == pytest.approx(reference.data.metrics["test/mse"], abs=1e-6)
+    print(f"\nslurm: job {accounting(slurm, job)} of 2 tasks, requeued after its first checkpoint, resumed run {run['info']['run_id']} "
+          f"to step {tags['stopped_step']}: test/mse {metrics['test/mse']:.6g}, uninterrupted {reference.data.metrics['test/mse']:.6g}")
 
 
 @pytest.fixture(scope="module")

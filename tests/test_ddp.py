@@ -122,6 +122,16 @@ def test_a_rank_never_takes_another_launchs_plan_and_waits_for_rank_zero_bounded
     assert not ranks.plan_file(checkpoints).exists()
 
 
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The run the kill tests below resume, trained by Lightning's launcher without a kill."""
+    folder = tmp_path_factory.mktemp("uninterrupted")
+    result = subprocess.run([sys.executable, "-m", "bench", "model=afa", *EPOCHS, *DDP], cwd=folder, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    _, (run,) = runs(folder)
+    return run
+
+
 def started_until_its_first_checkpoint(command: list[str], workdir) -> subprocess.Popen:
     """`command` started in a session of its own, returned once it has written last.ckpt (a kill then
     lands between checkpoints)."""
@@ -134,11 +144,12 @@ def started_until_its_first_checkpoint(command: list[str], workdir) -> subproces
     return process
 
 
-def test_ddp_trains_one_run_that_rank_zero_logs_resumes_and_scores_once(workdir, tmp_path_factory):
+def test_ddp_trains_one_run_that_rank_zero_logs_resumes_and_scores_once(workdir, tmp_path_factory, uninterrupted):
     """Lightning starts rank 1 by running the command again; it must neither wait for the lock rank
     zero holds (the deadlock this guards) nor open a run of its own. kill -9 of rank zero ends rank
-    1 too, and the rerun resumes the one run on both ranks. The test split is scored once, whole,
-    by rank zero: bench.evaluate of the logged model in one process gives the same figures."""
+    1 too, and the rerun resumes the one run on both ranks, to the test error of the run trained
+    without a kill. The test split is scored once, whole, by rank zero: bench.evaluate of the
+    logged model in one process gives the same figures."""
     command = [sys.executable, "-m", "bench", "model=afa", *EPOCHS, *DDP]
     process = started_until_its_first_checkpoint(command, workdir)
     os.kill(process.pid, signal.SIGKILL)
@@ -158,6 +169,7 @@ def test_ddp_trains_one_run_that_rank_zero_logs_resumes_and_scores_once(workdir,
     _, (run,) = runs(workdir)
     assert run.info.status == "FINISHED" and run.data.tags["train_processes"] == "2" and run.data.tags["stopped_step"] == "6"
     # 128 sequences, 32 a batch: each rank takes 2 of the 4 batches an epoch, 3 epochs are 6 steps of 64 sequences
+    assert run.data.metrics["test/mse"] == pytest.approx(uninterrupted.data.metrics["test/mse"], abs=1e-6)
     (folder,) = (workdir / "checkpoints").glob("*/")
     assert sorted(path.name for path in folder.iterdir()) == ["best.ckpt", "last.ckpt"]
 
@@ -197,11 +209,12 @@ def kill_tree(pid: int) -> None:
             os.kill(member, signal.SIGKILL)
 
 
-def test_a_torchrun_launch_killed_and_run_again_resumes_on_every_rank(workdir):
+def test_a_torchrun_launch_killed_and_run_again_resumes_on_every_rank(workdir, uninterrupted):
     """torchrun without --standalone (TORCHELASTIC_RUN_ID=none on every launch): the killed launch
     leaves its plan behind, and the relaunch's rank 1 took it for its own (it started fresh while
     rank 0 resumed, then crashed). Each launch's plan is its own now: the same command again resumes
-    the one run on both ranks, and the finished run leaves no plan behind."""
+    the one run on both ranks, to the test error of the run Lightning's launcher trained without a
+    kill, and the finished run leaves no plan behind."""
     import socket
 
     with socket.socket() as probe:
@@ -226,4 +239,5 @@ def test_a_torchrun_launch_killed_and_run_again_resumes_on_every_rank(workdir):
     assert "resuming MLflow run" in output and output.count("results: model=afa") == 1
     _, (run,) = runs(workdir)
     assert run.info.status == "FINISHED" and run.data.tags["train_processes"] == "2" and run.data.tags["stopped_step"] == "6"
+    assert run.data.metrics["test/mse"] == pytest.approx(uninterrupted.data.metrics["test/mse"], abs=1e-6)
     assert not list(workdir.glob("checkpoints/*.plan.json"))
