@@ -130,25 +130,35 @@ def test_an_installed_wheel_hashes_its_installed_files(tmp_path):
     assert run()[0] != version
 
 
-def test_a_code_change_retrains_a_sweep_as_new_runs(tmp_path):
-    """A 2-job sweep, then one comment changed in prednet.py, then the same sweep: its first line
-    counts both configurations as retrained and names the commit of their old runs; each job says
-    `retraining:`; the old runs stay as they were and two new runs of the new code_version are
-    trained. The same sweep again (same code) skips both; after another change, reuse=any_code
-    skips them too."""
+def test_only_code_a_run_imports_retrains_it(tmp_path):
+    """A 2-job sweep (copy-last, afa). A new model's file and an edit to the report, which no run
+    imports: the same sweep skips both. An edit to the metrics, which every run imports: its first
+    line counts both configurations as retrained and names the commit of their old runs, each job
+    says `retraining:`, the old runs stay as they were and two new runs of the new code_version are
+    trained. The same sweep again (same code) skips both; after another change, reuse=any_code skips
+    them too."""
     checkout, workdir = copy_checkout(tmp_path / "checkout", git=True), tmp_path / "work"
     workdir.mkdir()
     sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=checkout, capture_output=True, text=True, check=True).stdout.strip()
-    sweep = ["-m", "model=copylast,prednet", "seed=0", *SWEEP_QUICK]
+    sweep = ["-m", "model=copylast,afa", "seed=0", *SWEEP_QUICK]
 
     first = bench(checkout, sweep, workdir)
     assert first.returncode == 0, first.stderr[-3000:]
     assert first.stdout.splitlines()[0].endswith(f"from {sha}")  # a new database: nothing counted
     old = job_runs(workdir)
-    old_versions = {version_of(checkout, model) for model in ("copylast", "prednet")}
+    old_versions = {version_of(checkout, model) for model in ("copylast", "afa_prednet")}
     assert len(old) == 2 and {run.data.tags["code_version"] for run in old} == old_versions and len(old_versions) == 2
 
-    change_code(checkout, "a code change that changes no number")
+    (checkout / "src" / "models" / "nextframe.py").write_text('"""A new model."""\n')
+    with open(checkout / "src" / "bench" / "report" / "build.py", "a") as handle:
+        handle.write("# a better sentence in the report\n")
+    unrelated = bench(checkout, sweep, workdir)
+    assert unrelated.returncode == 0 and unrelated.stdout.count("skipped: config_hash") == 2 and "retraining:" not in unrelated.stdout, unrelated.stdout[-3000:]
+    old = job_runs(workdir)  # as that sweep left them: reused, so tagged with its id (reused_in_sweeps)
+    assert len(old) == 2 and {version_of(checkout, model) for model in ("copylast", "afa_prednet")} == old_versions
+
+    with open(checkout / "src" / "bench" / "run" / "metrics.py", "a") as handle:
+        handle.write("# an edit to the metrics\n")
     second = bench(checkout, sweep, workdir)
     assert second.returncode == 0, second.stderr[-3000:]
     line = second.stdout.splitlines()[0]
@@ -158,7 +168,7 @@ def test_a_code_change_retrains_a_sweep_as_new_runs(tmp_path):
     assert len(retraining) == 2 and "skipped" not in second.stdout
     assert all(any(f"from code {sha[:7]} (code_version {old})" in text for old in old_versions) for text in retraining), retraining
     runs = job_runs(workdir)
-    new_versions = {version_of(checkout, model) for model in ("copylast", "prednet")}  # prednet.py: every run imports it
+    new_versions = {version_of(checkout, model) for model in ("copylast", "afa_prednet")}  # metrics.py: every run imports it
     assert len(runs) == 4 and not new_versions & old_versions
     by_id = {run.info.run_id: run for run in runs}
     for before in old:  # untouched: status, end, tags, metrics
@@ -212,25 +222,3 @@ def test_an_unfinished_run_of_other_code_is_not_resumed(tmp_path):
     assert last.stat().st_mtime_ns != stale  # the folder now holds the new run's checkpoints
     steps = [point.step for point in client.get_metric_history(new.info.run_id, "train/loss")]
     assert steps and min(steps) == 0 and len(steps) == len(set(steps))  # trained from scratch, not on from a checkpoint
-
-
-def test_code_a_run_never_imports_retrains_nothing(tmp_path):
-    """A new model's file and an edit to the report leave a copy-last and an afa run reused (the same
-    sweep again skips both); an edit to the metrics, which every run imports, retrains both."""
-    checkout, workdir = copy_checkout(tmp_path / "checkout"), tmp_path / "work"
-    workdir.mkdir()
-    sweep = ["-m", "model=copylast,afa", "seed=0", *SWEEP_QUICK]
-    first = bench(checkout, sweep, workdir)
-    assert first.returncode == 0, first.stderr[-3000:]
-    (checkout / "src" / "models" / "nextframe.py").write_text('"""A new model."""\n')
-    with open(checkout / "src" / "bench" / "report" / "build.py", "a") as handle:
-        handle.write("# a better sentence in the report\n")
-    second = bench(checkout, sweep, workdir)
-    assert second.returncode == 0 and second.stdout.count("skipped: config_hash") == 2 and "retraining:" not in second.stdout, second.stdout[-3000:]
-    assert len(job_runs(workdir)) == 2
-    with open(checkout / "src" / "bench" / "run" / "metrics.py", "a") as handle:
-        handle.write("# an edit to the metrics\n")
-    third = bench(checkout, sweep, workdir)
-    assert third.returncode == 0 and third.stdout.count("retraining: ") == 2 and "skipped" not in third.stdout, third.stdout[-3000:]
-    assert third.stdout.splitlines()[0].endswith("2 of 2 configurations retrained, their code changed (old runs from an unknown commit)"), third.stdout.splitlines()[0]
-    assert len(job_runs(workdir)) == 4
