@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
+from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
-from bench.extend import continued_state
+from bench.extend import continued_state, seen
 from conftest import QUICK, run_cli
 
 TWO_EPOCHS = [arg for arg in QUICK if not arg.startswith("trainer.max_epochs")] + ["trainer.max_epochs=2", "threads=1", "model=prednet"]
@@ -35,6 +36,13 @@ def test_the_rules_state_is_replayed_and_the_best_checkpoint_moves(tmp_path):
     assert kept["best_model_path"] == str(new / "best.ckpt") and kept["dirpath"] == str(new) and list(kept["best_k_models"]) == [str(new / "best.ckpt")]
     assert state["Timer"] == {"time_elapsed": {"train": 12.0}}  # the training time so far goes on counting
     assert "PlateauStopping{'monitor': 'val/loss', 'mode': 'min'}" not in continued_state(checkpoint, old, new, None, 0.002, [1.0])["callbacks"]
+
+
+def test_the_rule_is_replayed_on_the_validations_the_checkpoint_has_seen():
+    """Lightning writes last.ckpt with each new best: a run that stopped at step 576 may resume from
+    step 256, and the validations after it are trained again, not counted twice."""
+    history = [Metric("val/loss", value, 0, step) for step, value in zip(range(63, 576, 64), [9, 8, 7, 6, 6.1, 6.2, 6.3, 6.2, 6.4])]
+    assert seen(reversed(history), 256) == [9, 8, 7, 6]  # logged at steps 63, 127, 191, 255
 
 
 def test_a_sweep_continued_to_a_larger_budget_equals_one_trained_straight_through(tmp_path):

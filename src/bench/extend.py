@@ -7,12 +7,15 @@ stopping rule or budget, each from its last checkpoint, as the sweep `SWEEP` + t
 Early stopping decides only when training stops: up to the old run's end, a run under a rule that
 would not have fired there (a stricter one: more patience, a smaller min_delta, a larger budget)
 has trained the same epochs. So each FINISHED training run of the sweep is continued instead of
-retrained: its configuration with the overrides (a new config_hash) gets a new run holding the old
-run's params, training curves and checkpoints, with the rule's state replayed on the old val/loss
-(bench.report.stats.replay), tagged `extends_run`; then the sweep's own command runs with the
-overrides, and the harness resumes each such run from its last.ckpt as it resumes a killed one.
-A run the new rule would have stopped earlier, a copy-last run (nothing to train) and a run of
-other code are not continued: the sweep trains them anew. A run continued from a resumed
+retrained, from its last.ckpt: Lightning writes it with each new best, so it can lie some epochs
+before the run's end, and those epochs are trained again (the same batches, the same numbers),
+now judged by the new rule. The configuration with the overrides (a new config_hash) gets a new
+run holding the old run's params, and its training curves and checkpoints up to that step, with
+the rule's state replayed on the val/loss seen by then (bench.report.stats.replay), tagged
+`extends_run`; then the sweep's own command runs with the overrides, and the harness resumes each
+such run as it resumes a killed one. A run the new rule would have stopped before that
+checkpoint, a copy-last run (nothing to train) and a run of other code are not continued: the
+sweep trains them anew. A run continued from a resumed
 checkpoint matches one trained straight through to about 1e-6 (tests/test_extend.py).
 """
 
@@ -79,6 +82,13 @@ def continued_state(checkpoint: dict, old_dir: Path, new_dir: Path, patience: in
     return {**checkpoint, "callbacks": callbacks}
 
 
+def seen(history, step: int) -> list[float]:
+    """The val/loss values, in order, of the validations a checkpoint at training step `step` has
+    seen: those logged before it (Lightning logs a validation at the step before the next; the
+    epochs after the checkpoint are trained and validated again when the run resumes)."""
+    return [metric.value for metric in sorted(history, key=lambda m: (m.step, m.timestamp)) if metric.step < step]
+
+
 def continue_run(client: RetryingClient, run, overrides: list[str]) -> str:
     """Open the continuation of FINISHED training run `run` under `overrides`; what was done, in words."""
     old_id = run.info.run_id
@@ -94,12 +104,12 @@ def continue_run(client: RetryingClient, run, overrides: list[str]) -> str:
         return f"{run.info.run_name} {old_id}: config_hash {new_hash} has a run already, which the sweep reuses or resumes"
     if not (old_dir / "last.ckpt").is_file():
         return f"{run.info.run_name} {old_id}: trained anew, it has no {old_dir / 'last.ckpt'}"
-    losses = [metric.value for metric in sorted(client.get_metric_history(old_id, "val/loss"), key=lambda m: (m.step, m.timestamp))]
+    checkpoint = torch.load(old_dir / "last.ckpt", map_location="cpu", weights_only=False)
+    step = checkpoint["global_step"]
+    losses = seen(client.get_metric_history(old_id, "val/loss"), step)
     patience, min_delta = cfg.train.patience, cfg.train.min_delta
     if patience is not None and any(waited >= patience for _, waited in replay(losses, min_delta)):
-        return f"{run.info.run_name} {old_id}: trained anew, train.patience={patience} train.min_delta={min_delta} would have stopped it before it ended"
-
-    checkpoint = torch.load(old_dir / "last.ckpt", map_location="cpu", weights_only=False)
+        return f"{run.info.run_name} {old_id}: trained anew, train.patience={patience} train.min_delta={min_delta} would have stopped it before step {step}"
     new_dir.mkdir(parents=True, exist_ok=True)
     if (old_dir / "best.ckpt").is_file():
         shutil.copyfile(old_dir / "best.ckpt", new_dir / "best.ckpt")
@@ -112,7 +122,7 @@ def continue_run(client: RetryingClient, run, overrides: list[str]) -> str:
     skipped = {*ENDED_TAGS, *SWEEP_TAGS}
     tags = {key: value for key, value in run.data.tags.items() if key not in skipped}
     # this checkout's commit and source (the code_version is the old run's, checked above): the commit that trains it on
-    tags |= source_tags(run_modules(cfg)) | {"config_hash": new_hash, "extends_run": old_id, "extends_step": run.data.tags.get("stopped_step", str(checkpoint["global_step"]))}
+    tags |= source_tags(run_modules(cfg)) | {"config_hash": new_hash, "extends_run": old_id, "extends_step": str(step)}
     new_id = client.create_run(run.info.experiment_id, run_name=run.info.run_name, tags=tags).info.run_id
     log_config(client, new_id, cfg)
     logged = {key for key in client.get_run(new_id).data.params}
@@ -120,11 +130,11 @@ def continue_run(client: RetryingClient, run, overrides: list[str]) -> str:
     for start in range(0, len(extra), 100):
         client.log_batch(new_id, params=extra[start : start + 100])
     client.log_inputs(new_id, datasets=run.inputs.dataset_inputs)
-    history = [Metric(m.key, m.value, m.timestamp, m.step) for key in run.data.metrics if key.startswith(TRAINING_METRICS) for m in client.get_metric_history(old_id, key)]
+    history = [Metric(m.key, m.value, m.timestamp, m.step) for key in run.data.metrics if key.startswith(TRAINING_METRICS) for m in client.get_metric_history(old_id, key) if m.step < step]
     for start in range(0, len(history), 1000):
         client.log_batch(new_id, metrics=history[start : start + 1000])
     client.set_terminated(new_id, "KILLED")  # unfinished, with a last.ckpt: the sweep's job resumes it
-    return f"{run.info.run_name} {old_id}: continued as run {new_id} (config_hash {new_hash}) from step {checkpoint['global_step']}"
+    return f"{run.info.run_name} {old_id}: continued as run {new_id} (config_hash {new_hash}) from step {step} (it stopped at {run.data.tags.get('stopped_step', '?')})"
 
 
 def extend(target: str, overrides: list[str], uri: str) -> None:
