@@ -21,6 +21,7 @@ checkpoint matches one trained straight through to about 1e-6 (tests/test_extend
 
 from __future__ import annotations
 
+import io
 import shlex
 import shutil
 import subprocess
@@ -35,7 +36,7 @@ from omegaconf import OmegaConf
 from bench.config.identity import config_hash
 from bench.errors import ConfigError
 from bench.evaluate import run_command
-from bench.report.stats import replay
+from bench.report.stats import plateau_at, replay
 from bench.tracking import selection
 from bench.tracking.provenance import code_version, run_modules, source_tags
 from bench.tracking.store import RetryingClient, latest_run, log_config
@@ -99,7 +100,7 @@ def continue_run(client: RetryingClient, run, overrides: list[str]) -> str:
     new_hash, version = config_hash(cfg), code_version(run_modules(cfg))
     new_dir = Path(cfg.checkpoint_dir).resolve() / new_hash
     if run.data.tags.get("code_version") != version:
-        return f"{run.info.run_name} {old_id}: retrained, it ran other code (code_version {run.data.tags.get('code_version')}, this is {version})"
+        return f"{run.info.run_name} {old_id}: trained anew, it ran other code (code_version {run.data.tags.get('code_version')}, this is {version})"
     if latest_run(client, run.info.experiment_id, new_hash) is not None:
         return f"{run.info.run_name} {old_id}: config_hash {new_hash} has a run already, which the sweep reuses or resumes"
     if not (old_dir / "last.ckpt").is_file():
@@ -108,16 +109,15 @@ def continue_run(client: RetryingClient, run, overrides: list[str]) -> str:
     step = checkpoint["global_step"]
     losses = seen(client.get_metric_history(old_id, "val/loss"), step)
     patience, min_delta = cfg.train.patience, cfg.train.min_delta
-    if patience is not None and any(waited >= patience for _, waited in replay(losses, min_delta)):
+    if patience is not None and plateau_at(losses, patience, min_delta) is not None:
         return f"{run.info.run_name} {old_id}: trained anew, train.patience={patience} train.min_delta={min_delta} would have stopped it before step {step}"
     new_dir.mkdir(parents=True, exist_ok=True)
     if (old_dir / "best.ckpt").is_file():
         shutil.copyfile(old_dir / "best.ckpt", new_dir / "best.ckpt")
     state = continued_state(checkpoint, old_dir, new_dir, patience, min_delta, losses)
-    with tempfile.TemporaryFile() as buffer:
-        torch.save(state, buffer)
-        buffer.seek(0)
-        write_atomic(new_dir / "last.ckpt", buffer.read())
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    write_atomic(new_dir / "last.ckpt", buffer.getvalue())
 
     skipped = {*ENDED_TAGS, *SWEEP_TAGS}
     tags = {key: value for key, value in run.data.tags.items() if key not in skipped}
