@@ -36,26 +36,31 @@ def test_contrast_pairs_by_seed_not_by_position():
     assert result.n == 3 and result.ratio == pytest.approx(0.9) and result.a_lower == 3
 
 
-def test_a_model_that_predicts_exactly_wins_on_every_seed_and_is_said_so():
-    """An error of 0 on every seed (SimVP given the action solves the minimal world) has no log: the
-    contrast is not dropped as unpaired (it was, leaving the best model out of the verdicts), but
-    scored as a ratio of 0 or infinity over every seed, with nothing to test; mixed zeros are
-    still left out, seed by seed."""
+def test_a_model_that_predicts_exactly_is_scored_like_any_other_and_monotone():
+    """SimVP given the action predicts the minimal world exactly: an error of 0 on some seeds, a few
+    roundings (4e-13) on others. A 0 has no log; leaving those seeds out (as the harness did) scored
+    0, 0, 0, 0, 4e-13 on one paired seed ("cannot tell") while 0 on all five read "lower on every
+    seed": an error lower on more seeds judged less. Taken at float32's resolution, every mix is
+    scored on all its seeds, the ratio only falls as A's errors do, and says where it is a bound."""
     from bench.report import verdicts
 
-    zero, errors = pd.Series([0.0] * 5, index=range(5)), pd.Series([1e-4, 2e-4, 1.5e-4, 1e-4, 3e-4], index=range(5))
-    lower, higher = stats.paired(zero, errors), stats.paired(errors, zero)
-    assert (lower.n, lower.ratio, lower.a_lower) == (5, 0.0, 5) and (higher.n, higher.ratio, higher.a_lower) == (5, math.inf, 0)
-    assert all(math.isnan(value) for value in (lower.low, lower.high, lower.p, lower.p_exact))
-    row = pd.Series({"A": "afa", "B": "simvp_action", **vars(higher), "unpaired": verdicts.unpaired(errors, zero)})
-    assert verdicts.verdict(row) == "**afa higher** on every seed (simvp_action exact: an error of 0)" and row.unpaired == ""
-    table = pd.DataFrame([{**row.to_dict(), "metric": "test/mse"}])
-    assert verdicts.contrast_table(table).ratio.iloc[0] == "∞"
-    mixed = zero.copy()
-    mixed[4] = 5e-5  # some seeds exact, one not: the log-ratio contrast of the seeds it can pair
-    partial = stats.paired(mixed, errors)
-    assert partial.n == 1 and partial.ratio == pytest.approx(0.5 / 3) and verdicts.unpaired(mixed, errors) == "0, 1, 2, 3"
-    assert stats.paired(zero, zero).n == 0  # both exact: nothing to tell apart
+    errors = pd.Series([1e-4, 2e-4, 1.5e-4, 1e-4, 3e-4], index=range(5))
+    steps = [[0.0] * 5, [0.0] * 4 + [4e-13], [0.0, 4e-13, 0.0, 4e-13, 0.0], [4e-13] * 5, [4e-13] * 4 + [5e-5]]
+    results = [stats.paired(pd.Series(values, index=range(5)), errors) for values in steps]
+    assert all(result.n == 5 and result.a_lower == 5 for result in results)
+    assert all(result.p < 0.05 for result in results)
+    assert [result.ratio for result in results] == sorted(result.ratio for result in results), "A's errors rise step by step"
+    assert results[0].p <= results[3].p, "every seed's log-ratio shifted alike: as consistent, a smaller effect"
+    assert [result.a_floored for result in results] == [5, 4, 3, 0, 0]
+    rows = [pd.Series({"A": "simvp_action", "B": "afa", "metric": "test/mse", **vars(result), "holm": result.p, "unpaired": ""}) for result in results]
+    assert all(verdicts.verdict(row) == "**simvp_action lower**" for row in rows)
+    table = verdicts.contrast_table(pd.DataFrame(rows))
+    assert table.ratio.str.startswith("≤").tolist() == [True, True, True, False, False]
+    assert "float32's resolution" in verdicts.contrast_lines(pd.DataFrame(rows[:1]))[0]
+    flipped = stats.paired(errors, pd.Series(steps[0], index=range(5)))
+    assert flipped.b_floored == 5 and verdicts.bound(flipped) == "≥" and flipped.ratio == pytest.approx(1 / results[0].ratio)
+    both = stats.paired(pd.Series(steps[0], index=range(5)), pd.Series(steps[0], index=range(5)))
+    assert (both.n, both.ratio, both.p) == (5, 1.0, 1.0), "both exact: nothing to tell apart"
 
 
 def test_exact_sign_flip_floor():
@@ -133,8 +138,8 @@ def test_interval_of_an_error_never_goes_below_zero():
     result = stats.interval(values)
     assert result.geometric and 0 < result.low < result.centre < result.high
     assert result.centre == pytest.approx(scipy_stats.gmean(values))
-    with_zero = stats.interval([0.0, 0.0001, 0.02])  # an exact zero: arithmetic, cut at zero
-    assert not with_zero.geometric and with_zero.low == 0.0
+    with_zero = stats.interval([0.0, 0.0001, 0.02])  # an exact zero: at float32's resolution, still on the log scale
+    assert with_zero.geometric and with_zero.floored == 1 and 0 < with_zero.low < with_zero.centre
     signed = stats.interval([-1.0, 0.0, 0.5], nonnegative=False)  # SSIM can be negative
     assert signed.low < -1
 
@@ -216,13 +221,15 @@ def test_rank_correlation_p_is_exact_over_every_ordering(pairs, exact):
     assert p == pytest.approx(exact) and how == "exact over all 720 orderings"
 
 
-def test_a_cut_interval_is_printed_as_its_range():
-    """An error that is exactly 0 on one seed falls back to the arithmetic interval, cut at 0; printed
-    as centre ± half its range it read 0.0067 ± 0.018 for these three, whose low end is below zero."""
+def test_an_error_below_resolution_is_printed_as_a_bound():
+    """An error that is exactly 0 on one seed used to fall back to the arithmetic interval: printed as
+    centre ± half its range it read 0.0067 ± 0.018 for these three, whose low end is below zero. On
+    the log scale, the 0 taken at float32's resolution, it is a range above zero marked as a bound."""
     from bench.report.tables import cell
 
-    cut = stats.interval([0.0, 0.0001, 0.02])
-    text = cell("test/mse", cut)
-    assert text == f"{cut.centre:.4g} (0–{cut.high:.3g})ᵃ", "a range, marked as not the log scale"
+    some = stats.interval([0.0, 0.0001, 0.02])
+    text = cell("test/mse", some)
+    assert text == f"≤{some.centre:.4g} ({some.low:.3g}–{some.high:.3g})" and 0 < some.low
     assert "±" not in text
+    assert cell("cf/sensitivity", stats.interval([0.0, 0.0, 0.0])) == f"≤{stats.ERROR_RESOLUTION:.2g}"  # an action-blind model
     assert "±" in cell("test/psnr", stats.interval([30.0, 31.0, 33.0], log_scale=False))

@@ -22,39 +22,52 @@ EXACT_ORDERINGS = 8  # up to this many configurations a rank correlation's p enu
 # A logged error is a float32 (torch) value, known to 2^-24 of itself: the log of a ratio of two,
 # to 2^-23. Identical log-ratios are then resolved no finer than that.
 LOG_RESOLUTION = 2.0**-23
+# The smallest error a float32 frame resolves: every pixel (values in [0, 1]) off by float32's
+# machine epsilon, 2^-23, gives a squared error of 2^-46 = 1.4e-14. An error below it (a model that
+# predicts the frames exactly logs 0, or a few roundings' worth) is taken at it: one rule on the log
+# scale for every value, where a 0 has no log. Its ratio to another error is then a bound.
+ERROR_RESOLUTION = 2.0**-46
 BOOTSTRAP_RESAMPLES = 10_000  # an episode contrast's interval
+
+
+def resolved(values: pd.Series) -> pd.Series:
+    """Errors with every value below ERROR_RESOLUTION taken at it."""
+    return values.clip(lower=ERROR_RESOLUTION)
 
 
 @dataclass(frozen=True)
 class Interval:
     """A configuration's central value over seeds and its 95% confidence interval.
 
-    For errors whose values are all positive, the geometric mean and the t interval of the mean
-    log, exponentiated: it never goes below zero. Otherwise (PSNR, SSIM, sizes and times, an error
-    that is exactly 0 on some seed) the arithmetic mean and its t interval, cut at 0 where the
-    metric cannot be negative, and at 1 for a share. `low` and `high` are NaN below two values."""
+    For errors (none negative), the geometric mean and the t interval of the mean log, exponentiated:
+    it never goes below zero. A value below ERROR_RESOLUTION is taken at it (`floored` counts them):
+    the centre is then an upper bound. Otherwise (PSNR, SSIM, sizes and times, shares) the arithmetic
+    mean and its t interval, cut at 0 where the metric cannot be negative, and at 1 for a share.
+    `low` and `high` are NaN below two values."""
 
     centre: float
     low: float
     high: float
     n: int
     geometric: bool
+    floored: int = 0
 
 
 def interval(values, log_scale: bool = True, nonnegative: bool = True, at_most: float = math.inf) -> Interval:
-    """The Interval of `values` over seeds: on the log scale if `log_scale` and all are positive;
+    """The Interval of `values` over seeds: on the log scale if `log_scale` and none is negative;
     an arithmetic one is cut at `at_most` too (a share: 1)."""
     values = pd.Series(np.sort(pd.Series(values, dtype=float).dropna().to_numpy()))  # sorted: the same sums whatever the runs' order
     n = len(values)
     if n == 0:
         return Interval(math.nan, math.nan, math.nan, 0, False)
-    geometric = log_scale and bool((values > 0).all())
-    data = np.log(values) if geometric else values
+    geometric = log_scale and bool((values >= 0).all())
+    floored = int((values < ERROR_RESOLUTION).sum()) if geometric else 0
+    data = np.log(resolved(values)) if geometric else values
     centre = float(data.mean())
     half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * data.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
     low, high = centre - half, centre + half
     if geometric:
-        return Interval(math.exp(centre), math.exp(low), math.exp(high), n, True)
+        return Interval(math.exp(centre), math.exp(low), math.exp(high), n, True, floored)
     if nonnegative and not math.isnan(low):
         low = max(low, 0.0)
     return Interval(centre, low, min(high, at_most) if not math.isnan(high) else high, n, False)
@@ -63,8 +76,10 @@ def interval(values, log_scale: bool = True, nonnegative: bool = True, at_most: 
 @dataclass(frozen=True)
 class Contrast:
     """A / B of one metric over the seeds both have: the geometric-mean ratio with its 95% CI, the
-    paired t-test on the log-ratios, the exact sign-flip (permutation) test of the same, and the
-    seeds on which A is lower. `holm` is filled in over the family (see `holm`)."""
+    paired t-test on the log-ratios, the exact sign-flip (permutation) test of the same, the seeds on
+    which A is lower, and the seeds on which A's and B's error was below ERROR_RESOLUTION and taken at
+    it (where only A's was, the ratio is an upper bound; only B's, a lower one). `holm` is filled in
+    over the family (see `holm`)."""
 
     n: int
     ratio: float
@@ -73,42 +88,25 @@ class Contrast:
     p: float
     p_exact: float
     a_lower: int
+    a_floored: int = 0
+    b_floored: int = 0
     holm: float = math.nan
 
 
 def paired(a: pd.Series, b: pd.Series) -> Contrast:
-    """Contrast of `a` over `b`, two Series of one metric indexed by seed (pairs where both have a
-    positive value; a seed that either lacks is left out).
-
-    Where one side is exact (an error of 0) on every seed both have, and the other is not on any,
-    the ratio is 0 or infinite on each seed alike: the contrast says so (ratio 0 or inf, over those
-    seeds) with nothing to test, and no interval or p; see `exact`. Otherwise a seed with a 0 on
-    one side has no log-ratio and is left out."""
+    """Contrast of `a` over `b`, two Series of one error indexed by seed (a seed that either lacks is
+    left out). Every value is on the log scale, an error below ERROR_RESOLUTION taken at it, so a 0
+    (a model that predicts the frames exactly) is scored like any other value: an error at least as
+    far below the other's, on as many seeds, is never judged less significant."""
     both = pd.concat([a.rename("a"), b.rename("b")], axis=1).dropna().sort_index()  # by seed: the same sums whatever the runs' order
-    side = exact(both.a, both.b)
-    if side:
-        return Contrast(len(both), 0.0 if side == "A" else math.inf, math.nan, math.nan, math.nan, math.nan, int((both.a < both.b).sum()))
-    both = both[(both.a > 0) & (both.b > 0)]
     n = len(both)
     if n == 0:
         return Contrast(0, math.nan, math.nan, math.nan, math.nan, math.nan, 0)
-    logs = np.log(both.a.to_numpy() / both.b.to_numpy())
+    logs = np.log(resolved(both.a).to_numpy() / resolved(both.b).to_numpy())
     a_lower = int((both.a < both.b).sum())
+    floored = [int((side < ERROR_RESOLUTION).sum()) for side in (both.a, both.b)]
     mean, low, high, p, p_exact = mean_test(logs, LOG_RESOLUTION)
-    return Contrast(n, math.exp(mean), math.exp(low), math.exp(high), p, p_exact, a_lower)
-
-
-def exact(a: pd.Series, b: pd.Series) -> str | None:
-    """"A" or "B": the side whose error is 0 on every one of these paired seeds while the other's is
-    positive on each, else None. Errors of 0 (a model that predicts the frames exactly) have no
-    log, and no seed-to-seed spread to test against: the other side is above it on every seed."""
-    if len(a) == 0:
-        return None
-    if (a == 0).all() and (b > 0).all():
-        return "A"
-    if (b == 0).all() and (a > 0).all():
-        return "B"
-    return None
+    return Contrast(n, math.exp(mean), math.exp(low), math.exp(high), p, p_exact, a_lower, *floored)
 
 
 def mean_test(values: np.ndarray, resolution: float) -> tuple[float, float, float, float, float]:

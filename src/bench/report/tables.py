@@ -9,7 +9,7 @@ import math
 import pandas as pd
 
 from bench.report import plots as report_plots
-from bench.report.stats import Interval, interval
+from bench.report.stats import ERROR_RESOLUTION, Interval, interval
 from bench.report.verdicts import BASELINE, HEADLINE
 from bench.tracking.selection import column, natural
 
@@ -28,18 +28,20 @@ def over_seeds(metric: str, values) -> Interval:
 
 def cell(metric: str, centre: Interval) -> str:
     """A configuration's value: the centre and its 95% CI as a range where the interval is not
-    symmetric (errors: geometric, or cut at 0), mean ± half-width otherwise (PSNR, SSIM). An error
-    that is 0 on some seed has no log scale: its arithmetic interval, cut at 0, is marked ᵃ."""
+    symmetric (errors: geometric; or cut at 0), mean ± half-width otherwise (PSNR, SSIM). An error
+    below float32's resolution on some seed, taken at it, makes the centre an upper bound: "≤"."""
     if math.isnan(centre.centre):
         return "—"
     if metric == "params":
         return f"{centre.centre:,.0f}"
+    at_most = "≤" if centre.floored else ""
+    if centre.floored == centre.n:  # every seed below the resolution: one value, no interval
+        return f"≤{ERROR_RESOLUTION:.2g}"
     if math.isnan(centre.low):
-        return f"{centre.centre:.4g}"
-    arithmetic = "" if centre.geometric or metric in NOT_ERRORS else "ᵃ"  # an error with a 0 on some seed: no log scale
-    if centre.geometric or arithmetic or not math.isclose(centre.centre - centre.low, centre.high - centre.centre):
+        return f"{at_most}{centre.centre:.4g}"
+    if centre.geometric or not math.isclose(centre.centre - centre.low, centre.high - centre.centre):
         # On the log scale, or cut at 0: not centre ± a half-width, whose low end would read below zero
-        return f"{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g}){arithmetic}"
+        return f"{at_most}{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g})"
     return f"{centre.centre:.4g} ± {(centre.high - centre.low) / 2:.2g}"
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench.report.stats import Contrast, EpisodeContrast, ended_on_plateau, episode_contrast, exact, holm, paired, rank_correlation
+from bench.report.stats import ERROR_RESOLUTION, Contrast, EpisodeContrast, ended_on_plateau, episode_contrast, holm, paired, rank_correlation
 from bench.tracking.selection import column
 
 HEADLINE = "test/mse"
@@ -159,19 +159,32 @@ def unscored(finished: pd.DataFrame, pairs: list[tuple[str, str]], table: pd.Dat
 
 
 def unpaired(a: pd.Series, b: pd.Series) -> str:
-    """The seeds that `a` or `b` has but that the log-ratio contrast could not pair, e.g. "4": a seed
-    that failed on one side, or an error of 0, which has no log (unless one side is 0 on every
-    paired seed: stats.exact)."""
-    both = pd.concat([a.rename("a"), b.rename("b")], axis=1).dropna()
-    kept = set(both.index) if exact(both.a, both.b) else set(a[a > 0].index) & set(b[b > 0].index)
-    seeds = (set(a.index) | set(b.index)) - kept
-    return ", ".join(str(seed) for seed in sorted(seeds))
+    """The seeds that `a` or `b` has but the other lacks, e.g. "4": a seed that failed on one side."""
+    both = pd.concat([a.rename("a"), b.rename("b")], axis=1)
+    return ", ".join(str(seed) for seed in sorted(both.index[both.isna().any(axis=1)]))
 
 
 def seeds_text(row) -> str:
     """ "lower on 3 of 4 seeds" and, where some were not paired, which."""
     left_out = row.unpaired if isinstance(row.unpaired, str) else ""  # read back from a csv: NaN
     return f" ({'seeds' if ',' in left_out else 'seed'} {left_out} unpaired)" if left_out else ""
+
+
+def bound(row) -> str:
+    """ "≤" where A's error was below float32's resolution on some seed and taken at it (its ratio is
+    at most the one printed), "≥" where B's was, "" where neither (or both: no bound either way)."""
+    a, b = getattr(row, "a_floored", 0) or 0, getattr(row, "b_floored", 0) or 0  # read back from a csv of an older report: absent
+    return "≤" if a and not b else "≥" if b and not a else ""
+
+
+def floored_text(row) -> str:
+    """Which side's error was below float32's resolution, on how many seeds, and what that makes of the ratio."""
+    sides = [(name, count) for name, count in ((row.A, getattr(row, "a_floored", 0)), (row.B, getattr(row, "b_floored", 0))) if count and pd.notna(count)]
+    if not sides:
+        return ""
+    which = " and ".join(f"{name}'s on {int(count)}" for name, count in sides)
+    meaning = {"≤": "the ratio is an upper bound", "≥": "the ratio is a lower bound", "": "no bound either way"}[bound(row)]
+    return f" (error below float32's resolution, taken at {ERROR_RESOLUTION:.2g}: {which} of {row.n} seeds; {meaning})"
 
 
 def success_contrasts(finished: pd.DataFrame, pairs: list[tuple[str, str]], episodes: pd.DataFrame) -> pd.DataFrame:
@@ -229,8 +242,6 @@ def rank_line(summary: pd.DataFrame) -> str | None:
 
 
 def verdict(row) -> str:
-    if row.n and row.ratio in (0.0, math.inf):  # stats.exact: one side's error is 0 on every paired seed
-        return f"**{row.A} {'lower' if row.ratio == 0 else 'higher'}** on every seed ({row.A if row.ratio == 0 else row.B} exact: an error of 0)"
     if row.n < 2 or math.isnan(row.holm):
         return f"cannot tell with {row.n} paired seed{'s' if row.n != 1 else ''}"
     if row.holm < ALPHA:
@@ -244,11 +255,14 @@ def contrast_lines(table: pd.DataFrame) -> list[str]:
     for (a, b), group in table.groupby(["A", "B"], sort=False):
         parts = []
         for row in group.itertuples():
-            if math.isnan(row.holm):  # one paired seed, or one side exact on every seed: a ratio, nothing to test
-                parts.append(f"{row.metric} ratio {row.ratio:.3g}, lower on {row.a_lower} of {row.n}{seeds_text(row)}: {verdict(row)}")
+            if math.isnan(row.holm):  # one paired seed: a ratio, nothing to test
+                parts.append(f"{row.metric} ratio {bound(row)}{row.ratio:.3g}, lower on {row.a_lower} of {row.n}{seeds_text(row)}{floored_text(row)}: {verdict(row)}")
                 continue
             interval_text = "" if math.isnan(row.low) else f", 95% CI {row.low:.3g}–{row.high:.3g}"
-            parts.append(f"{row.metric} ratio {row.ratio:.3g}{interval_text}, Holm p = {row.holm:.2g}, lower on {row.a_lower} of {row.n} seeds{seeds_text(row)}: {verdict(row)}")
+            parts.append(
+                f"{row.metric} ratio {bound(row)}{row.ratio:.3g}{interval_text}, Holm p = {row.holm:.2g}, lower on {row.a_lower} of {row.n} seeds"
+                f"{seeds_text(row)}{floored_text(row)}: {verdict(row)}"
+            )
         lines.append(f"`{a}` / `{b}`: " + "; ".join(parts) + ".")
     return lines
 
@@ -260,7 +274,7 @@ def number(value: float) -> str:
 
 def contrast_table(table: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({
-        "contrast": table.A + " / " + table.B, "metric": table.metric, "n": table.n, "ratio": table.ratio.map(number),
+        "contrast": table.A + " / " + table.B, "metric": table.metric, "n": table.n, "ratio": [bound(row) + number(row.ratio) for row in table.itertuples()],
         "95% CI": [("—" if math.isnan(low) else f"{low:.3g}–{high:.3g}") for low, high in zip(table.low, table.high)],
         "p (t, log ratio)": table.p.map(number), "p (exact sign-flip)": table.p_exact.map(number), "Holm p": table.holm.map(number),
         "A lower": [f"{row.a_lower} of {row.n}{seeds_text(row)}" for row in table.itertuples()], "verdict": [verdict(row) for row in table.itertuples()],
