@@ -1,6 +1,7 @@
 """The documents a user reads hold up: every relative link and file path in the README, docs/ and
-reports/README.md resolves, the README stays a front door (README_LINES), and docs/contract.md
-names every key the configs compose."""
+reports/README.md resolves, the README stays a front door (README_LINES), reports/README.md lists
+every committed report and none holds an interval below zero, and docs/contract.md names every key
+the configs compose."""
 
 from __future__ import annotations
 
@@ -54,6 +55,31 @@ def test_the_readme_is_a_front_door():
     assert lines <= README_LINES, f"README.md has {lines} lines: move a subject's details to its page under docs/"
     linked = set(re.findall(r"\]\(docs/([\w.]+\.md)\)", (ROOT / "README.md").read_text()))
     assert linked == {path.name for path in (ROOT / "docs").glob("*.md")}, "every page of docs/ is linked from the README"
+
+
+REPORTS = ROOT / "reports"
+NUMBER = r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?"
+
+
+def test_reports_readme_lists_every_report_folder():
+    """Each row of reports/README.md's tables names one folder, with its question, commit, seeds,
+    convergence and command; every folder of reports/ (and of reports/parts/) has its row."""
+    text = (REPORTS / "README.md").read_text()
+    rows = re.findall(r"^\| \[`([\w./-]+)/`\]\((?:parts/)?[\w./-]+\)(?: \|[^|\n]*){5} \|$", text, flags=re.M)
+    listed = sorted(rows)
+    folders = sorted(p.name for p in REPORTS.iterdir() if p.is_dir() and p.name != "parts")
+    parts = sorted(p.name for p in (REPORTS / "parts").iterdir() if p.is_dir()) if (REPORTS / "parts").is_dir() else []
+    assert listed == sorted(folders + parts), "reports/README.md lists exactly the report folders, one row each with 6 columns"
+
+
+@pytest.mark.parametrize("report", sorted(REPORTS.glob("**/report.md")), ids=lambda path: str(path.parent.relative_to(REPORTS)))
+def test_no_committed_report_holds_an_interval_below_zero(report):
+    """An error's interval is geometric, so never below zero; a mean ± half-width or a range that
+    reaches below zero (the old format printed 51) is a figure a reader cannot use."""
+    text = report.read_text()
+    below = [m.group(0) for m in re.finditer(rf"({NUMBER}) ± ({NUMBER})", text) if float(m.group(1)) - float(m.group(2)) < 0]
+    below += [m.group(0) for m in re.finditer(rf"\(({NUMBER})–({NUMBER})\)", text) if float(m.group(1)) < 0]
+    assert not below, f"intervals below zero: {below[:5]}"
 
 
 def composed_keys() -> set[str]:
