@@ -392,6 +392,10 @@ def test_a_report_is_rebuilt_from_its_own_files(store, tmp_path):
     """python -m bench.report --from DIR: the same tables, byte for byte, without the MLflow store
     (the sweep: declared contrasts, a failed job, a run at its budget; plots and text again)."""
     uri, _, _, store_path = store
+    client = MlflowClient(uri)
+    run = client.search_runs([client.get_experiment_by_name("bench").experiment_id], "tags.sweep_id = 's1'", max_results=1)[0]
+    for tag, value in {"job_dir": str(tmp_path / "multirun" / "0"), "mlflow.source.name": str(tmp_path / "src" / "bench" / "__main__.py"), "mlflow.user": "someone"}.items():
+        client.set_tag(run.info.run_id, tag, value)  # what a real run logs of the machine it ran on
     first = report.write_report(uri, "s1", tmp_path / "from-mlflow")
     assert report.main(["--from", str(first), "--out", str(tmp_path / "again")]) == 0
     again = tmp_path / "again" / "s1"
@@ -401,6 +405,8 @@ def test_a_report_is_rebuilt_from_its_own_files(store, tmp_path):
             assert (first / name).read_bytes() == (again / name).read_bytes(), name
     assert (again / "learning.png").is_file() and f"Report: `python -m bench.report --from {first}`" in (again / "report.md").read_text()
     assert (again / "runs.csv").read_bytes() == (first / "runs.csv").read_bytes()  # its own files, written again as read
+    saved = (first / "runs.csv").read_text()
+    assert str(tmp_path) not in saved and "someone" not in saved, "no machine's paths or user in a report"
 
 
 def test_each_contrast_is_set_beside_the_same_contrast_of_another_report(store, tmp_path, capsys):

@@ -20,12 +20,16 @@ from bench.tracking.selection import Selection, column
 RUNS, CURVES, EPISODES, SELECTION = "runs.csv", "curves.csv", "control_episodes.csv", "selection.json"
 SAVED = ("name", "uri", "parent_id", "command", "contrasts", "evaluations", "controls", "plan", "other_plans")
 TEXT = ("run_id", "run_name", "status", "control_run_id", "control_git_sha")  # besides params.* and tags.*
+# Tags that name the machine a run ran on (its paths, its user), which no table reads: a committed
+# report holds no machine's paths.
+MACHINE_TAGS = ("tags.mlflow.source.name", "tags.mlflow.source.git.repoURL", "tags.job_dir", "tags.mlflow.user")
 
 
 def save(folder: Path, selection: Selection, histories: pd.DataFrame, uri: str) -> None:
     """runs.csv, curves.csv and selection.json of a report (its control_episodes.csv is a table of
-    its own); `uri` is the store as the report names it (portable, no credentials)."""
-    selection.runs.to_csv(folder / RUNS, index=False)
+    its own); `uri` is the store as the report names it (portable, no credentials). The runs are
+    saved without MACHINE_TAGS."""
+    selection.runs.drop(columns=[tag for tag in MACHINE_TAGS if tag in selection.runs]).to_csv(folder / RUNS, index=False)
     histories.to_csv(folder / CURVES, index=False)
     saved = {key: getattr(selection, key) for key in SAVED} | {"uri": uri}
     (folder / SELECTION).write_text(json.dumps(saved, indent=1) + "\n")
