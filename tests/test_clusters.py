@@ -263,7 +263,9 @@ def ray_head(tmp_path_factory):
     command = [ray, "start", "--head", "--block", "--node-ip-address=127.0.0.1", f"--port={port}", "--num-cpus=2", "--include-dashboard=false"]
     command += ["--disable-usage-stats", f"--temp-dir={folder}", f"--ray-client-server-port={free_port()}", f"--dashboard-agent-listen-port={free_port()}"]
     try:
-        daemons.start("ray", command, {k: v for k, v in env.items() if k != "RAY_ADDRESS"}, stop=signal.SIGINT)  # --block stops its processes on ^C
+        # Killed outright at the end: on ^C or SIGTERM `ray start --block` and its gcs_server outlive the
+        # other daemons by more than the 30 s Daemons.stop waits (31 s of teardown), then get SIGKILL anyway.
+        daemons.start("ray", command, {k: v for k, v in env.items() if k != "RAY_ADDRESS"}, stop=signal.SIGKILL)
         daemons.wait_for("the Ray head", lambda: succeeds([ray, "status", f"--address=127.0.0.1:{port}"], env), seconds=120)
         yield env
     finally:
