@@ -448,12 +448,15 @@ def test_parts_of_one_study_merge_and_parts_of_other_code_do_not(tmp_path, capsy
             for seed in (seed for seed in seeds if seed < len(mses)):
                 tags = {"model": "afa", "data": "minimal", "seed": str(seed), "sweep_id": sweep, "mlflow.parentRunId": parent, "code_version": "c1", **CLEAN, **PLATEAU}
                 add_run(client, experiment_id, {"seed": seed, "model.num_gu": num_gu}, tags, mses[seed], copylast=COPY_LAST[seed])
+        for seed in seeds:  # another model: its code_version is its own (the code it imports), in both parts
+            tags = {"model": "copylast", "data": "minimal", "seed": str(seed), "sweep_id": sweep, "mlflow.parentRunId": parent, "code_version": "k1", **CLEAN}
+            add_run(client, experiment_id, {"seed": seed, "model.num_gu": "copy"}, tags, COPY_LAST[seed], copylast=COPY_LAST[seed])
     parts = [report.write_report(uri, sweep, tmp_path / "parts") for sweep in ("p1", "p2")]
     whole = report.write_report(uri, "bench", tmp_path / "whole")  # every run of the experiment, from MLflow
     merged = report.rebuild([str(part) for part in parts], "bench", tmp_path / "merged")
     for name in ("results.csv", "summary.csv", "contrasts.csv"):
         assert (merged / name).read_bytes() == (whole / name).read_bytes(), name
-    assert list(pd.read_csv(merged / "summary.csv").n) == [5, 5, 4, 5]
+    assert list(pd.read_csv(merged / "summary.csv").n) == [5, 4, 5, 5, 5]
 
     other = client.search_runs([experiment_id], "tags.sweep_id = 'p2'")[0]
     client.set_tag(other.info.run_id, "code_version", "c2")
@@ -461,6 +464,6 @@ def test_parts_of_one_study_merge_and_parts_of_other_code_do_not(tmp_path, capsy
     capsys.readouterr()
     assert report.main(["--from", *map(str, parts), "--out", str(tmp_path / "refused")]) == 2
     error = capsys.readouterr().err.strip()
-    assert error.startswith("error: --from: the parts ran different code (code_version") and "c1" in error and "c2" in error and "\n" not in error
+    assert error.startswith("error: --from: the parts ran different code (") and " on minimal, code_version " in error and "c2" in error and "\n" not in error
     assert report.main(["--from", str(tmp_path), "--out", str(tmp_path / "refused")]) == 2
     assert capsys.readouterr().err.startswith(f"error: --from {tmp_path}: no runs.csv, curves.csv, selection.json there")

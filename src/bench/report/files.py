@@ -53,10 +53,17 @@ def load(folders: list[Path], name: str | None = None) -> tuple[Selection, pd.Da
     metas = [json.loads((folder / SELECTION).read_text()) for folder in folders]
     runs = [read_table(folder / RUNS) for folder in folders]
     episodes = [read_table(folder / EPISODES).drop(columns="configuration") for folder in folders if (folder / EPISODES).is_file()]
-    versions = {str(folder): sorted(set(column(part, "tags.code_version")) - {""}) for folder, part in zip(folders, runs)}
-    if len(folders) > 1 and len({version for found in versions.values() for version in found}) > 1:
-        listed = "; ".join(f"{folder}: {', '.join(found) or 'none'}" for folder, found in versions.items())
-        raise LookupError(f"--from: the parts ran different code (code_version {listed}): merge only parts run from one commit")
+    # Each model and world has a code_version of its own (the code its runs import): the parts must
+    # agree model by model, not on one version for the whole study.
+    versions = pd.concat([pd.DataFrame({"folder": str(folder), "model": column(part, "tags.model"), "data": column(part, "tags.data"),
+                                        "code_version": column(part, "tags.code_version")}) for folder, part in zip(folders, runs)])  # fmt: skip
+    versions = versions[versions.code_version != ""]
+    split = versions.groupby(["model", "data"]).code_version.nunique()
+    if len(folders) > 1 and (split > 1).any():
+        model, data = split[split > 1].index[0]
+        mine = versions[(versions.model == model) & (versions.data == data)].drop_duplicates(["folder", "code_version"])
+        listed = "; ".join(f"{row.folder}: {row.code_version}" for row in mine.itertuples())
+        raise LookupError(f"--from: the parts ran different code ({model} on {data}, code_version {listed}): merge only parts run from one commit")
     declared = {json.dumps(meta["contrasts"]) for meta in metas}
     if len(declared) > 1:
         raise LookupError(f"--from: the parts declare different contrasts ({' vs '.join(sorted(declared))}): name the ones to score with --contrast")
