@@ -10,14 +10,15 @@ from pathlib import Path
 
 import pandas as pd
 
+from bench.report.stats import ERROR_RESOLUTION
 from bench.report.verdicts import trained
 from bench.tracking.selection import Selection, column, natural, seeded_keys
 
 
 RESULTS_NOTE = (
     "Errors (MSE, MAE, rollout, cf/mse, cf/sensitivity): geometric mean over seeds with its 95% confidence interval "
-    "(t interval of the mean log error, so it never goes below zero). An error below float32's resolution (2^-46 = 1.4e-14, every "
-    "pixel off by float32's epsilon; a 0, as an action-blind model's cf/sensitivity) is taken at it, which makes the value an "
+    "(t interval of the mean log error, so it never goes below zero). An error below float32's resolution (2^-46 = "
+    f"{ERROR_RESOLUTION:.2g}, every pixel off by float32's epsilon; a 0, as an action-blind model's cf/sensitivity) is taken at it, which makes the value an "
     "upper bound, marked ≤. Shares (control/*): the "
     "arithmetic mean, its interval cut at 0 and 1. PSNR and SSIM: mean ± 95% half-width. "
     "n = seeds that finished (each counts its newest finished run); `at budget` counts runs that ended on their step or epoch budget still improving. "
@@ -49,7 +50,8 @@ CLOSED_LOOP_NOTE = (
     "(prednet, afa, concat) is scored in both ways of feeding its predictions back: `lotter` (coxlab/prednet: x̂_{t−1} "
     "is treated as the actual x_t) and `zero_error` (x̂_t is, so the layer-0 error is zero); its `rollout/` metrics are "
     "the one its `eval.closed_loop` names. ConvLSTM has one closed loop (x̂_{t−1} stands in for its input x_{t−1}), "
-    "copy-last repeats the last true frame. Geometric mean and 95% CI over seeds; an error below float32's resolution (1.4e-14: "
+    "copy-last repeats the last true frame. Geometric mean and 95% CI over seeds; an error below float32's resolution "
+    f"({ERROR_RESOLUTION:.2g}: "
     "a perfect prediction) is taken at it, marked ≤."
 )
 AGAINST_NOTE = (
@@ -71,8 +73,8 @@ def contrasts_note(ns) -> str:
         "seed: the ratio is the geometric mean of A's metric over B's on the same seed, with its 95% CI; p is the paired "
         "t-test on the log-ratios, their spread taken as at least the float32 rounding of a logged error, so that a larger and "
         "more consistent effect is never judged less significant, down to every seed the same. An error below float32's "
-    "resolution (1.4e-14, a 0 included) is taken at it, so a perfect prediction is scored like any other; the ratio is then a "
-    "bound (≤: A's error was below it on some seed, ≥: B's). Beside it, the exact sign-flip "
+        f"resolution ({ERROR_RESOLUTION:.2g}, a 0 included) is taken at it, so a perfect prediction is scored like any other; the "
+        "ratio is then a bound (≤: A's error was below it on some seed, ≥: B's). Beside it, the exact sign-flip "
         f"(permutation) test of the same, whose smallest possible value is 2/2^n: {floors}. Holm p is the t-test's p "
         "adjusted by Holm's step-down method over the family of contrasts of that metric. A verdict says lower or higher only "
         "where Holm p < 0.05; `A lower` counts the seeds where A's error is below B's. Against copy-last, test/mse uses each "

@@ -34,14 +34,14 @@ def cell(metric: str, centre: Interval) -> str:
         return "—"
     if metric == "params":
         return f"{centre.centre:,.0f}"
-    at_most = "≤" if centre.floored else ""
+    mark = "≤" if centre.floored else ""
     if centre.floored == centre.n:  # every seed below the resolution: one value, no interval
         return f"≤{ERROR_RESOLUTION:.2g}"
     if math.isnan(centre.low):
-        return f"{at_most}{centre.centre:.4g}"
+        return f"{mark}{centre.centre:.4g}"
     if centre.geometric or not math.isclose(centre.centre - centre.low, centre.high - centre.centre):
         # On the log scale, or cut at 0: not centre ± a half-width, whose low end would read below zero
-        return f"{at_most}{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g})"
+        return f"{mark}{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g})"
     return f"{centre.centre:.4g} ± {(centre.high - centre.low) / 2:.2g}"
 
 

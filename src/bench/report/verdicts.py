@@ -170,19 +170,26 @@ def seeds_text(row) -> str:
     return f" ({'seeds' if ',' in left_out else 'seed'} {left_out} unpaired)" if left_out else ""
 
 
+def floored(row) -> tuple[int, int]:
+    """A's and B's seeds whose error was below float32's resolution and taken at it (0 where a row,
+    read back from the contrasts.csv of an older report, lacks the counts)."""
+    counts = (getattr(row, "a_floored", 0), getattr(row, "b_floored", 0))
+    return tuple(int(count) if pd.notna(count) else 0 for count in counts)
+
+
 def bound(row) -> str:
     """ "≤" where A's error was below float32's resolution on some seed and taken at it (its ratio is
     at most the one printed), "≥" where B's was, "" where neither (or both: no bound either way)."""
-    a, b = getattr(row, "a_floored", 0) or 0, getattr(row, "b_floored", 0) or 0  # read back from a csv of an older report: absent
+    a, b = floored(row)
     return "≤" if a and not b else "≥" if b and not a else ""
 
 
 def floored_text(row) -> str:
     """Which side's error was below float32's resolution, on how many seeds, and what that makes of the ratio."""
-    sides = [(name, count) for name, count in ((row.A, getattr(row, "a_floored", 0)), (row.B, getattr(row, "b_floored", 0))) if count and pd.notna(count)]
+    sides = [(name, count) for name, count in zip((row.A, row.B), floored(row)) if count]
     if not sides:
         return ""
-    which = " and ".join(f"{name}'s on {int(count)}" for name, count in sides)
+    which = " and ".join(f"{name}'s on {count}" for name, count in sides)
     meaning = {"≤": "the ratio is an upper bound", "≥": "the ratio is a lower bound", "": "no bound either way"}[bound(row)]
     return f" (error below float32's resolution, taken at {ERROR_RESOLUTION:.2g}: {which} of {row.n} seeds; {meaning})"
 
