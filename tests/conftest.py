@@ -28,6 +28,15 @@ from hydra import compose, initialize_config_dir
 from bench.config import trainer_args  # noqa: F401 (registers trainer/lightning, which the composed configs start from)
 from bench.config.paths import config_dir
 
+# pytest-xdist runs the suite on several workers (`-n` in pyproject.toml). Each worker, and every
+# run its tests start, takes the worker's share of the cores: OpenMP threads spin, and two workers
+# of two threads each on two cores ran an in-process training 10x slower. bench.run.cores divides
+# a started run's OMP_NUM_THREADS further among the runs beside it.
+WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if WORKERS > 1 and "OMP_NUM_THREADS" not in os.environ:
+    os.environ["OMP_NUM_THREADS"] = str(max(1, len(os.sched_getaffinity(0)) // WORKERS))
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
 # A training short enough for tests: a few batches of the real default config.
 QUICK = [
     "trainer.max_epochs=1",

@@ -22,6 +22,8 @@ from mlflow.tracking import MlflowClient
 from bench.tracking.uris import ui_url
 from conftest import QUICK, free_port, run_cli, unavailable
 
+pytestmark = pytest.mark.xdist_group("test_browser")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
+
 SHOTS = os.environ.get("BENCH_SCREENSHOTS")  # a folder: each UI test also saves its page there as PNG
 REPORTS = sorted((Path(__file__).resolve().parents[1] / "reports").glob("*/report.html"))
 # As the machine's notes say: without the background-networking flags Chromium keeps dialling out.

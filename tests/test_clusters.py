@@ -28,6 +28,8 @@ from mlflow.tracking import MlflowClient
 
 from conftest import JOB_QUICK, QUICK, SECRET, Daemons, free_port, rest, run_cli, sweep_on_server, unavailable
 
+pytestmark = pytest.mark.xdist_group("server")  # the session's PostgreSQL and MLflow server (and this file's SLURM cluster): one worker starts them for this file and test_server.py
+
 SEARCH = os.pathsep.join([os.environ.get("PATH", ""), "/usr/sbin", "/sbin"])
 SLURM_BINARIES = ("munged", "mariadb-install-db", "mariadbd", "slurmdbd", "slurmctld", "slurmd", "sbatch", "sacct", "sacctmgr", "sinfo")
 CREDENTIALS = {"MLFLOW_TRACKING_USERNAME": "alice", "MLFLOW_TRACKING_PASSWORD": SECRET}

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -72,19 +74,33 @@ def test_a_run_beside_another_takes_its_share_and_says_why(workdir):
 
 def test_runs_under_other_tmpdirs_count_each_other(tmp_path):
     """SLURM gives each job a TMPDIR of its own, and a slot folder per TMPDIR (or per user) saw no
-    other run: the folder is the machine's, so a run started under another TMPDIR is counted here."""
+    other run: the folder is the machine's, so a run started under another TMPDIR is counted here.
+    The child's own slot is checked, not a count of the machine's runs: other runs (a parallel
+    test, a sweep beside the suite) may start or end meanwhile."""
     (tmp_path / "job").mkdir()
-    code = "from bench.run.cores import SharedCores; import time; SharedCores(None).__enter__(); print('held', flush=True); time.sleep(60)"
-    before = live_runs()
+    code = "from bench.run.cores import SharedCores; import time; held = SharedCores(None).__enter__(); print(held.path, flush=True); time.sleep(60)"
     child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env={**os.environ, "TMPDIR": str(tmp_path / "job")})
     try:
-        assert child.stdout.readline().strip() == "held"
-        assert live_runs() == before + 1
+        slot = Path(child.stdout.readline().strip())
+        assert slot.parent == cores.FOLDER and held(slot)  # in this machine's folder, locked: live_runs() here counts it
     finally:
         child.kill()
         child.wait()
-    assert live_runs() == before
+    live_runs()
+    assert not slot.exists()  # its holder is gone: the next count removes it
     assert cores.FOLDER.stat().st_mode & 0o1777 == 0o1777  # every user may add a slot, only its owner remove it
+
+
+def held(slot: Path) -> bool:
+    """Whether some process holds `slot`'s flock (what live_runs counts)."""
+    fd = os.open(slot, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
 
 
 def test_runs_of_another_user_count_each_other(tmp_path):

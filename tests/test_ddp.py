@@ -16,6 +16,8 @@ from bench.errors import ConfigError
 from bench.run import ranks
 from conftest import JOB_QUICK, QUICK, run_cli
 
+pytestmark = pytest.mark.xdist_group("test_ddp")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
+
 DDP = ["trainer.strategy=ddp", "trainer.devices=2", "trainer.accelerator=cpu", "threads=1"]
 EPOCHS = [arg for arg in QUICK if not arg.startswith("trainer.max_epochs")] + ["trainer.max_epochs=3"]  # a kill lands between checkpoints
 

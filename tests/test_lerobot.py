@@ -25,6 +25,8 @@ from data.lerobot import LeRobotDataModule
 from data.minimal import MinimalDataModule
 from data.push import PushDataModule
 
+pytestmark = pytest.mark.xdist_group("test_lerobot")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
+
 PUSH = {"episodes": {"train": 3, "val": 1, "test": 1}, "episode_length": 12, "stride": 1, "supersample": 1, "workers": 1}
 MINIMAL = {"height": 8, "width": 12, "seq_len": 10, "batch_size": 8, "num_sequences": {"train": 24, "val": 8, "test": 8}}
 

@@ -18,6 +18,8 @@ from data.linetracer import policy as linetracer_policy, scene as linetracer_sce
 from data.datamodule import SPLITS
 from data.linetracer import LineTracerDataModule
 
+pytestmark = pytest.mark.xdist_group("test_linetracer")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
+
 ROOT = Path(__file__).resolve().parents[1]
 
 TINY = dict(

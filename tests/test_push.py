@@ -17,6 +17,8 @@ from data.datamodule import split_seed
 from data.push import PushDataModule
 from conftest import assert_same, run_cli
 
+pytestmark = pytest.mark.xdist_group("test_push")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
+
 TINY = dict(
     height=16, width=16, seq_len=6, stride=4, batch_size=2, episode_length=30,
     episodes={"train": 2, "val": 1, "test": 1}, supersample=2, workers=1, seed=3,

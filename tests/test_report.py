@@ -17,6 +17,8 @@ from bench.report import build as report, stats
 from bench.tracking import selection
 from bench.tracking.selection import EPISODES_ARTIFACT
 
+pytestmark = pytest.mark.xdist_group("test_report")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
+
 CLEAN = {"git_sha": "abc123"}  # one commit, no uncommitted changes
 PLATEAU = {"stopping_reason": "plateau", "converged": "true", "evaluated_checkpoint": "best.ckpt (step 8, val/loss 0.1)"}
 VALIDATIONS = [0.5, 0.3, 0.2, 0.19, 0.1895, 0.189, 0.1885, 0.1884]  # flat from the 4th on: a plateau at patience 3 that lasts to the end

@@ -24,6 +24,9 @@ from bench.errors import ConfigError
 from bench.tracking.uris import check_uri
 from conftest import JOB_QUICK, PG_PASSWORD, SECRET, free_port, rest, run_cli, sweep_on_server
 
+pytestmark = pytest.mark.xdist_group("server")  # the session's PostgreSQL and MLflow server: one worker starts them for this file and test_clusters.py
+
+
 @pytest.fixture(scope="module")
 def server_sweep(server, tmp_path_factory):
     """Two jobs, two at a time, with tracking=server and the URI and credentials from the environment."""

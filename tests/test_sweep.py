@@ -15,6 +15,8 @@ from bench.config.presets import normalise_preset
 from bench.tracking import selection
 from conftest import QUICK, run_cli
 
+pytestmark = pytest.mark.xdist_group("test_sweep")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
+
 # QUICK with one training batch and one test batch per job: these tests are about the sweep.
 SWEEP_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
 
