@@ -95,6 +95,20 @@ def test_a_resumed_run_counts_the_training_time_before_its_kill(make_cfg, workdi
     assert before > 0 and wall < seconds <= before + wall
 
 
+def test_last_ckpt_is_the_last_validated_epoch_not_the_last_best(make_cfg, workdir):
+    """At lr 1e-30 the weights do not move in float32 and val/loss never improves after the first epoch: best.ckpt stays there, and last.ckpt,
+    which a killed run resumes from, is the end of the third epoch (Lightning's save_last wrote it
+    only beside a new best, so a kill after a plateau trained the whole plateau again)."""
+    cfg = make_cfg(["model=afa", *EPOCHS, "optim.lr=1e-30", "train.patience=null"])
+    datamodule, model = prepare(cfg)
+    with SharedCores(1) as cores:
+        trainer, checkpoint, *_ = fit(cfg, datamodule, task_of(cfg, datamodule, model), workdir, None, False, cores)
+    step = lambda name: torch.load(workdir / name, map_location="cpu", weights_only=False)["global_step"]  # noqa: E731
+    assert trainer.global_step == 12 and step("last.ckpt") == 12  # 3 epochs of QUICK's 4 batches
+    assert step("best.ckpt") == 4 and checkpoint.best_model_path == str(workdir / "best.ckpt")
+    assert sorted(path.name for path in workdir.glob("*.ckpt")) == ["best.ckpt", "last.ckpt"]
+
+
 def test_non_finite_loss_fails_the_run(workdir):
     result = run_cli(["model=afa", "optim.lr=1e30", *EPOCHS], workdir)
     assert result.returncode != 0

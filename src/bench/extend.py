@@ -7,16 +7,16 @@ stopping rule or budget, each from its last checkpoint, as the sweep `SWEEP` + t
 Early stopping decides only when training stops: up to the old run's end, a run under a rule that
 would not have fired there (a stricter one: more patience, a smaller min_delta, a larger budget)
 has trained the same epochs. So each FINISHED training run of the sweep is continued instead of
-retrained, from its last.ckpt: Lightning writes it with each new best, so it can lie some epochs
-before the run's end, and those epochs are trained again (the same batches, the same numbers),
-now judged by the new rule. The configuration with the overrides (a new config_hash) gets a new
-run holding the old run's params, and its training curves and checkpoints up to that step, with
-the rule's state replayed on the val/loss seen by then (bench.report.stats.replay), tagged
-`extends_run`; then the sweep's own command runs with the overrides, and the harness resumes each
-such run as it resumes a killed one. A run the new rule would have stopped before that
-checkpoint, a copy-last run (nothing to train) and a run of other code are not continued: the
-sweep trains them anew. A run continued from a resumed
-checkpoint matches one trained straight through to about 1e-6 (tests/test_extend.py).
+retrained, from its last.ckpt: the harness writes it at every validation, but older code wrote it
+only with each new best, so in an older run it can lie some epochs before the end, and those epochs
+are trained again (the same batches, the same numbers), now judged by the new rule. The
+configuration with the overrides (a new config_hash) gets a new run holding the old run's params,
+and its training curves and checkpoints up to that step, with the rule's state replayed on the
+val/loss seen by then (bench.report.stats.replay), tagged `extends_run`; then the sweep's own
+command runs with the overrides, and the harness resumes each such run as it resumes a killed one.
+A run the new rule would have stopped before that checkpoint, a copy-last run (nothing to train)
+and a run of other code are not continued: the sweep trains them anew. A run continued from a
+resumed checkpoint matches one trained straight through to about 1e-6 (tests/test_extend.py).
 """
 
 from __future__ import annotations

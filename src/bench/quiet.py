@@ -28,7 +28,7 @@ RANK_ZERO_LINES = (
 LOG_LINES = {
     **dict.fromkeys(("lightning.pytorch.utilities.rank_zero", "pytorch_lightning.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"), RANK_ZERO_LINES),
     "mlflow.store.db.utils": ("Creating initial MLflow database tables", "Updating database tables"),
-    "mlflow.pytorch": ("Saving pytorch model by Pickle or CloudPickle",),  # the harness pickles on purpose (README: the logged model)
+    "mlflow.pytorch": ("Saving pytorch model by Pickle or CloudPickle",),  # the harness pickles on purpose (docs/evaluation.md: the logged model)
 }
 
 

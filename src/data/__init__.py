@@ -1,4 +1,4 @@
-"""The worlds: datamodules that generate their data (README, Worlds). This package never imports bench."""
+"""The worlds: datamodules that generate their data (docs/worlds.md). This package never imports bench."""
 
 
 class SettingError(ValueError):

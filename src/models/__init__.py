@@ -1,4 +1,4 @@
-"""The models: plain torch.nn.Modules, one file each (README, Models). This package never imports bench."""
+"""The models: plain torch.nn.Modules, one file each (docs/models.md). This package never imports bench."""
 
 
 class SettingError(ValueError):

@@ -2,15 +2,14 @@
 
 torch's OpenMP threads spin while they wait for work, which makes a run alone fast; but two runs
 that each spin a thread on every core keep preempting each other's spinners, and on a 2-core
-machine a pair took 6.6 times as long as the same two runs one after the other (README, "Runs that
-share a machine"). Passive waiting (OMP_WAIT_POLICY=PASSIVE) cures the pair and slows a run alone
-by half. So each run holds a slot, a locked file in one folder of the machine (every user's and
-every TMPDIR's runs alike: /dev/shm/bench-runs, sticky and world-writable like /tmp), for its
-life, and uses torch's default thread count divided by the slots held (at least one), recounted
-once a second while it trains, validates and tests: alone it keeps every thread, and runs that
-start or end beside it change its share within a second. `threads=N` fixes the count (the run
-still holds a slot, so the others count it).
-"""
+machine a pair took 6.6 times as long as the same two runs one after the other (docs/clusters.md,
+"Runs that share a machine"). Passive waiting (OMP_WAIT_POLICY=PASSIVE) cures the pair and slows a
+run alone by half. So each run holds a slot, a locked file in one folder of the machine (every
+user's and every TMPDIR's runs alike: /dev/shm/bench-runs, sticky and world-writable like /tmp),
+for its life, and uses torch's default thread count divided by the slots held (at least one),
+recounted once a second while it trains, validates and tests: alone it keeps every thread, and runs
+that start or end beside it change its share within a second. `threads=N` fixes the count (the run
+still holds a slot, so the others count it)."""
 
 from __future__ import annotations
 

@@ -38,13 +38,16 @@ def fit(cfg, datamodule, task: PredictionTask, checkpoints: Path, resume: Path |
     """Lightning's fit (from `resume` if given) with the harness's callbacks: (trainer, its
     ModelCheckpoint, its PlateauStopping or None, its TrainThroughput, training seconds)."""
     throughput = TrainThroughput()
-    # last.ckpt after every validation, so a killed run resumes from its last finished epoch.
-    checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", save_last=True)
+    # best.ckpt at each new best val/loss, the weights a run is evaluated with; last.ckpt at every
+    # validation, so that a killed run resumes from its last validated epoch (Lightning's save_last
+    # writes last.ckpt only beside a new best: a run killed after a long plateau trained it again).
+    checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss")
+    last = ModelCheckpoint(dirpath=checkpoints, filename="last", enable_version_counter=False)  # no monitor, top 1: the newest
     plateau = PlateauStopping(cfg.train.patience, cfg.train.min_delta) if cfg.train.patience is not None else None
     # Lightning's Timer keeps the training time in every checkpoint, so a resumed run counts the
     # time before its kill too; trainer.max_time brings Lightning's own Timer instead.
     timers = [Timer()] if cfg.trainer.get("max_time") is None else []
-    callbacks = [cores, throughput, checkpoint, ValidateAtMaxSteps(), *timers, *([plateau] if plateau else []), *([] if progress_bar(cfg) else [EpochLines()])]
+    callbacks = [cores, throughput, checkpoint, last, ValidateAtMaxSteps(), *timers, *([plateau] if plateau else []), *([] if progress_bar(cfg) else [EpochLines()])]
     trainer = build("trainer", cfg.trainer, logger=logger, callbacks=callbacks, enable_progress_bar=progress_bar(cfg))
     if any(p.requires_grad for p in task.model.parameters()):  # copy-last has nothing to train
         with ranks.launching():
@@ -71,7 +74,8 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     client.set_tag(run_id, "evaluated_checkpoint", evaluated_checkpoint(checkpoint, trainer) if trainable else "none (nothing to train)")
     processes = trainer.world_size
     if processes > 1:  # the other ranks have exited: the test split is scored once, whole, here
-        trainer = tester(cfg, logger=logger, callbacks=[cores, checkpoint, *([plateau] if plateau else [])], enable_progress_bar=progress_bar(cfg))  # the fit's stateful callbacks, whose states best.ckpt holds
+        stateful = [callback for callback in trainer.callbacks if isinstance(callback, (SharedCores, ModelCheckpoint, PlateauStopping))]  # whose states best.ckpt holds
+        trainer = tester(cfg, logger=logger, callbacks=stateful, enable_progress_bar=progress_bar(cfg))
     task.eval()
     # The checkpoint with the lowest val/loss, as a user of ModelCheckpoint expects, not the last weights.
     best = checkpoint.best_model_path if trainable else ""  # none if no validation ran (trainer.limit_val_batches=0)
