@@ -58,16 +58,19 @@ def test_the_slot_of_a_killed_run_is_not_counted(tmp_path):
 
 
 def test_a_run_beside_another_takes_its_share_and_says_why(workdir):
-    """A real run while this test holds a slot takes half of torch's default threads, and its tags
-    and log say so; threads=3 wins over the share."""
+    """A real run while this test holds a slot takes half of torch's default threads (the machine's
+    cores: OMP_NUM_THREADS set to them, not to a test worker's share), and its tags and log say so;
+    threads=3 wins over the share."""
+    machine = len(os.sched_getaffinity(0))
+    env = {**os.environ, "OMP_NUM_THREADS": str(machine)}
     with SharedCores(None):
-        shared = subprocess.run([sys.executable, "-m", "bench", *QUICK, "tracking.uri=sqlite:///mlflow.db"], cwd=workdir, capture_output=True, text=True, timeout=300)
-        fixed = subprocess.run([sys.executable, "-m", "bench", *QUICK, "seed=1", "threads=3", "tracking.uri=sqlite:///mlflow.db"], cwd=workdir, capture_output=True, text=True, timeout=300)
+        shared = subprocess.run([sys.executable, "-m", "bench", *QUICK, "tracking.uri=sqlite:///mlflow.db"], cwd=workdir, env=env, capture_output=True, text=True, timeout=300)
+        fixed = subprocess.run([sys.executable, "-m", "bench", *QUICK, "seed=1", "threads=3", "tracking.uri=sqlite:///mlflow.db"], cwd=workdir, env=env, capture_output=True, text=True, timeout=300)
     assert shared.returncode == 0 and fixed.returncode == 0, shared.stderr[-2000:] + fixed.stderr[-2000:]
     client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")  # absolute: MLflow caches a store by its URI
     tags = {run.data.params["seed"]: run.data.tags for run in client.search_runs([client.get_experiment_by_name("bench").experiment_id])}
     # another bench run elsewhere on this machine (a sweep beside the tests) only lowers the share
-    assert max(map(int, tags["0"]["torch_threads"].split(","))) <= max(1, cores.DEFAULT_THREADS // 2) and "bench runs on this machine" in tags["0"]["torch_threads_why"]
+    assert max(map(int, tags["0"]["torch_threads"].split(","))) <= max(1, machine // 2) and "bench runs on this machine" in tags["0"]["torch_threads_why"]
     assert tags["1"]["torch_threads"] == "3" and tags["1"]["torch_threads_why"] == "threads=3"
     assert "bench runs on this machine" in shared.stdout  # the run's log line says it too
 
