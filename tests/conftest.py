@@ -30,8 +30,9 @@ from bench.config.paths import config_dir
 
 # pytest-xdist runs the suite on several workers (`-n` in pyproject.toml). Each worker, and every
 # run its tests start, takes the worker's share of the cores: OpenMP threads spin, and two workers
-# of two threads each on two cores ran an in-process training 10x slower. bench.run.cores divides
-# a started run's OMP_NUM_THREADS further among the runs beside it.
+# of two threads each on two cores (beside a study's two runs) took 1,429 s over test_training's
+# in-process trainings, 314 s with the share. bench.run.cores divides a started run's
+# OMP_NUM_THREADS further among the runs beside it.
 WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 if WORKERS > 1 and "OMP_NUM_THREADS" not in os.environ:
     os.environ["OMP_NUM_THREADS"] = str(max(1, len(os.sched_getaffinity(0)) // WORKERS))
