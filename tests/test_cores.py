@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import fcntl
 import os
 import signal
 import subprocess
@@ -16,7 +15,7 @@ from mlflow import MlflowClient
 
 from bench.errors import ConfigError
 from bench.run import cores
-from bench.run.cores import SharedCores, live_runs
+from bench.run.cores import SharedCores, held, live_runs
 
 
 def test_runs_beside_each_other_split_torchs_threads_and_take_them_back(tmp_path, monkeypatch):
@@ -92,18 +91,6 @@ def test_runs_under_other_tmpdirs_count_each_other(tmp_path):
     live_runs()
     assert not slot.exists()  # its holder is gone: the next count removes it
     assert cores.FOLDER.stat().st_mode & 0o1777 == 0o1777  # every user may add a slot, only its owner remove it
-
-
-def held(slot: Path) -> bool:
-    """Whether some process holds `slot`'s flock (what live_runs counts)."""
-    fd = os.open(slot, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        return False
-    except BlockingIOError:
-        return True
-    finally:
-        os.close(fd)
 
 
 def test_runs_of_another_user_count_each_other(tmp_path):

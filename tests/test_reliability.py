@@ -96,9 +96,10 @@ def test_a_resumed_run_counts_the_training_time_before_its_kill(make_cfg, workdi
 
 
 def test_last_ckpt_is_the_last_validated_epoch_not_the_last_best(make_cfg, workdir):
-    """At lr 1e-30 the weights do not move in float32 and val/loss never improves after the first epoch: best.ckpt stays there, and last.ckpt,
-    which a killed run resumes from, is the end of the third epoch (Lightning's save_last wrote it
-    only beside a new best, so a kill after a plateau trained the whole plateau again)."""
+    """At lr 1e-30 the weights do not move in float32 and val/loss never improves after the first
+    epoch: best.ckpt stays there, and last.ckpt, which a killed run resumes from, is the end of the
+    third epoch (Lightning's save_last wrote it only beside a new best, so a kill after a plateau
+    trained the whole plateau again)."""
     cfg = make_cfg(["model=afa", *EPOCHS, "optim.lr=1e-30", "train.patience=null"])
     datamodule, model = prepare(cfg)
     with SharedCores(1) as cores:

@@ -36,23 +36,30 @@ DEFAULT_THREADS = torch.get_num_threads()  # torch's own choice here (OMP_NUM_TH
 RECOUNT_S = 1.0
 
 
+def held(slot: Path) -> bool | None:
+    """Whether a live process holds `slot`'s flock (None if the file is gone: released meanwhile)."""
+    try:
+        fd = os.open(slot, os.O_RDONLY)
+    except FileNotFoundError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+
+
 def live_runs(folder: Path = FOLDER) -> int:
     """Slots whose holder is alive (it holds the file's flock); a dead holder's file is removed."""
     count = 0
     for path in folder.glob("*.run"):
-        try:
-            fd = os.open(path, os.O_RDONLY)
-        except FileNotFoundError:
-            continue  # released meanwhile
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            count += 1
-        else:  # nobody holds it: its run died without releasing it (kill -9)
+        alive = held(path)
+        count += bool(alive)
+        if alive is False:  # nobody holds it: its run died without releasing it (kill -9)
             with contextlib.suppress(FileNotFoundError, PermissionError):  # another user's: the sticky folder keeps it theirs
                 path.unlink()
-        finally:
-            os.close(fd)
     return count
 
 
