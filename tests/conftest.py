@@ -34,9 +34,23 @@ from bench.config.paths import config_dir
 # in-process trainings, 314 s with the share. bench.run.cores divides a started run's
 # OMP_NUM_THREADS further among the runs beside it.
 WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+
 if WORKERS > 1 and "OMP_NUM_THREADS" not in os.environ:
     os.environ["OMP_NUM_THREADS"] = str(max(1, len(os.sched_getaffinity(0)) // WORKERS))
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: one worker more than the cores (pyproject's --maxprocesses caps it). Part of the
+    suite waits rather than computes (a server or SLURM starting, a job or a port polled): on this
+    2-core machine its processes used 1,263 s of CPU in all (user and system, measured beside a
+    study), where CI's whole job on two idle cores took 1,038 s, set-up included. At one thread a
+    worker, a third worker cannot make threads spin against each other. PYTEST_XDIST_AUTO_NUM_WORKERS,
+    or -n N, decides when given."""
+    if "PYTEST_XDIST_AUTO_NUM_WORKERS" in os.environ:
+        return None  # xdist's own provider reads it
+    return len(os.sched_getaffinity(0)) + 1
+
 
 # A training short enough for tests: a few batches of the real default config.
 QUICK = [
