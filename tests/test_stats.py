@@ -225,11 +225,16 @@ def test_an_error_below_resolution_is_printed_as_a_bound():
     """An error that is exactly 0 on one seed used to fall back to the arithmetic interval: printed as
     centre ± half its range it read 0.0067 ± 0.018 for these three, whose low end is below zero. On
     the log scale, the 0 taken at float32's resolution, it is a range above zero marked as a bound."""
-    from bench.report.tables import cell
+    from bench.report.tables import cell, over_seeds
 
     some = stats.interval([0.0, 0.0001, 0.02])
     text = cell("test/mse", some)
     assert text == f"≤{some.centre:.4g} ({some.low:.3g}–{some.high:.3g})" and 0 < some.low
     assert "±" not in text
     assert cell("cf/sensitivity", stats.interval([0.0, 0.0, 0.0])) == f"≤{stats.ERROR_RESOLUTION:.2g}"  # an action-blind model
-    assert "±" in cell("test/psnr", stats.interval([30.0, 31.0, 33.0], log_scale=False))
+    assert "±" in cell("test/psnr", over_seeds("test/psnr", [30.0, 31.0, 33.0]))  # inside its range: centre ± half-width
+    # Two seeds (t(1) = 12.7): the t interval of PSNR reached -25 dB and SSIM's 1.11; each is cut at
+    # the values its metric can take, as a range (the interval of 37.38 ± 62 dB in a 2-seed report)
+    psnr, ssim = over_seeds("test/psnr", [32.5, 42.26]), over_seeds("test/ssim", [0.976, 0.9955])
+    assert cell("test/psnr", psnr) == f"{psnr.centre:.4g} (0–{psnr.high:.3g})" and psnr.high == pytest.approx(37.38 + 62.0, abs=0.1)
+    assert cell("test/ssim", ssim) == f"{ssim.centre:.4g} ({ssim.low:.3g}–1)" and ssim.low == pytest.approx(0.9858 - 0.124, abs=1e-3)

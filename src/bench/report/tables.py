@@ -14,7 +14,11 @@ from bench.report.verdicts import BASELINE, HEADLINE
 from bench.tracking.selection import column, natural
 
 TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
-SIGNED = ("test/psnr", "test/ssim")  # not errors, and may be negative: arithmetic means
+SIGNED = ("test/psnr", "test/ssim")  # not errors: arithmetic means, each interval cut at the range its metric can take
+# PSNR is 10 log10(1 / mse) at data range 1: at least 0 dB, as every world's frames and every
+# model's prediction (clipped to [0, pixel_max = 1]) lie in [0, 1], so mse <= 1. SSIM is at most 1.
+# (With 2 seeds, t(1) = 12.7 stretched 37.4 dB of PSNR to 37.4 +- 62.)
+RANGES = {"test/psnr": (0.0, math.inf), "test/ssim": (-math.inf, 1.0)}
 CONTROL_METRICS = ["control/success", "control/random_success", "control/oracle_success"]  # where runs were controlled (bench.control)
 NOT_ERRORS = (*SIGNED, "params", "train_time_s", *CONTROL_METRICS)  # arithmetic means: the log scale is for errors
 # The PredNet family is scored in each closed loop (bench.run.metrics.Evaluation); other models have one, rollout/mse_h.
@@ -23,12 +27,13 @@ MODE_CURVES = {"lotter": "rollout_lotter/mse_h", "zero_error": "rollout_zero_err
 
 def over_seeds(metric: str, values) -> Interval:
     """The metric's values over seeds as an Interval on its own scale: the log scale for errors."""
-    return interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=metric not in SIGNED, at_most=1.0 if metric in CONTROL_METRICS else math.inf)
+    low, high = RANGES.get(metric, (0.0, 1.0 if metric in CONTROL_METRICS else math.inf))
+    return interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=low == 0.0, at_most=high)
 
 
 def cell(metric: str, centre: Interval) -> str:
     """A configuration's value: the centre and its 95% CI as a range where the interval is not
-    symmetric (errors: geometric; or cut at 0), mean ± half-width otherwise (PSNR, SSIM). An error
+    symmetric (errors: geometric; or cut at its metric's range), mean ± half-width otherwise. An error
     below float32's resolution on some seed, taken at it, makes the centre an upper bound: "≤"."""
     if math.isnan(centre.centre):
         return "—"
@@ -40,7 +45,7 @@ def cell(metric: str, centre: Interval) -> str:
     if math.isnan(centre.low):
         return f"{mark}{centre.centre:.4g}"
     if centre.geometric or not math.isclose(centre.centre - centre.low, centre.high - centre.centre):
-        # On the log scale, or cut at 0: not centre ± a half-width, whose low end would read below zero
+        # On the log scale, or cut at the metric's range: not centre ± a half-width, whose end would read past it
         return f"{mark}{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g})"
     return f"{centre.centre:.4g} ± {(centre.high - centre.low) / 2:.2g}"
 
