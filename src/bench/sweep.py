@@ -15,6 +15,7 @@ follows it, so parallel jobs do not oversubscribe the CPU (1 thread each with n_
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import copy
 import json
@@ -22,7 +23,9 @@ import logging
 import os
 import secrets
 import shlex
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -137,6 +140,18 @@ def stop_on_error():
         raise SystemExit(1) from None
 
 
+def interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+
+def terminate_as_interrupt() -> None:
+    """SIGTERM (`kill`, `scancel`, a container stopping) ends the sweep as ^C does: through every
+    handler that marks a run KILLED or FAILED, where by default it ended the process at once and
+    left its runs RUNNING. Lightning adds its own handler during a fit and calls this one after it."""
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, interrupt)
+
+
 class SweepCallback(Callback):
     """One MLflow parent run per multirun, its report when the last job ends, and a non-zero exit
     listing the jobs that failed."""
@@ -170,11 +185,21 @@ class SweepCallback(Callback):
             self.experiment_id = ensure_experiment(uri, config.tracking.experiment)  # creates the database, once, here
             self.parent_id = RetryingClient(uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
         os.environ[SWEEP_ID], os.environ[PARENT_RUN_ID] = self.sweep_id, self.parent_id
+        self.ended = False
+        atexit.register(self.abandon, uri)  # an interrupted sweep never reaches on_multirun_end
+        terminate_as_interrupt()
         print(f"  parent run: {where_to_view(uri, self.experiment_id, self.parent_id)}", flush=True)
         print(f"  its runs: {ui_url(uri, self.experiment_id)} (search tags.sweep_id = '{self.sweep_id}')", flush=True)
         print(f"  the report goes to {Path(self.reports_dir) / self.sweep_id}/", flush=True)
 
+    def abandon(self, uri: str) -> None:
+        """At exit without on_multirun_end (^C, SIGTERM, an exception out of the launcher): the
+        parent run is KILLED, not left RUNNING; running the sweep again finishes its jobs."""
+        if not self.ended:
+            RetryingClient(uri).set_terminated(self.parent_id, "KILLED")
+
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
+        self.ended = True
         for name in (SWEEP_ID, PARENT_RUN_ID):
             os.environ.pop(name, None)
         uri = config.tracking.uri
