@@ -34,7 +34,6 @@ from bench.config.paths import config_dir
 # in-process trainings, 314 s with the share. bench.run.cores divides a started run's
 # OMP_NUM_THREADS further among the runs beside it.
 WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
-
 if WORKERS > 1 and "OMP_NUM_THREADS" not in os.environ:
     os.environ["OMP_NUM_THREADS"] = str(max(1, len(os.sched_getaffinity(0)) // WORKERS))
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))

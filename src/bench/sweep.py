@@ -185,8 +185,7 @@ class SweepCallback(Callback):
             self.experiment_id = ensure_experiment(uri, config.tracking.experiment)  # creates the database, once, here
             self.parent_id = RetryingClient(uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
         os.environ[SWEEP_ID], os.environ[PARENT_RUN_ID] = self.sweep_id, self.parent_id
-        self.ended = False
-        atexit.register(self.abandon, uri)  # an interrupted sweep never reaches on_multirun_end
+        atexit.register(self.abandon, uri)  # an interrupted sweep never reaches on_multirun_end, which unregisters it
         terminate_as_interrupt()
         print(f"  parent run: {where_to_view(uri, self.experiment_id, self.parent_id)}", flush=True)
         print(f"  its runs: {ui_url(uri, self.experiment_id)} (search tags.sweep_id = '{self.sweep_id}')", flush=True)
@@ -195,11 +194,10 @@ class SweepCallback(Callback):
     def abandon(self, uri: str) -> None:
         """At exit without on_multirun_end (^C, SIGTERM, an exception out of the launcher): the
         parent run is KILLED, not left RUNNING; running the sweep again finishes its jobs."""
-        if not self.ended:
-            RetryingClient(uri).set_terminated(self.parent_id, "KILLED")
+        RetryingClient(uri).set_terminated(self.parent_id, "KILLED")
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
-        self.ended = True
+        atexit.unregister(self.abandon)
         for name in (SWEEP_ID, PARENT_RUN_ID):
             os.environ.pop(name, None)
         uri = config.tracking.uri

@@ -14,12 +14,12 @@ from bench.report.verdicts import BASELINE, HEADLINE
 from bench.tracking.selection import column, natural
 
 TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
-SIGNED = ("test/psnr", "test/ssim")  # not errors: arithmetic means, each interval cut at the range its metric can take
+SIGNED = ("test/psnr", "test/ssim")  # not errors: arithmetic means
+CONTROL_METRICS = ["control/success", "control/random_success", "control/oracle_success"]  # where runs were controlled (bench.control)
+# The values an arithmetic metric can take, at which its interval is cut; any other: at least 0.
 # PSNR is 10 log10(1 / mse) at data range 1: at least 0 dB, as every world's frames and every
 # model's prediction (clipped to [0, pixel_max = 1]) lie in [0, 1], so mse <= 1. SSIM is at most 1.
-# (With 2 seeds, t(1) = 12.7 stretched 37.4 dB of PSNR to 37.4 +- 62.)
-RANGES = {"test/psnr": (0.0, math.inf), "test/ssim": (-math.inf, 1.0)}
-CONTROL_METRICS = ["control/success", "control/random_success", "control/oracle_success"]  # where runs were controlled (bench.control)
+RANGES = {"test/psnr": (0.0, math.inf), "test/ssim": (-math.inf, 1.0), **{metric: (0.0, 1.0) for metric in CONTROL_METRICS}}
 NOT_ERRORS = (*SIGNED, "params", "train_time_s", *CONTROL_METRICS)  # arithmetic means: the log scale is for errors
 # The PredNet family is scored in each closed loop (bench.run.metrics.Evaluation); other models have one, rollout/mse_h.
 MODE_CURVES = {"lotter": "rollout_lotter/mse_h", "zero_error": "rollout_zero_error/mse_h"}
@@ -27,7 +27,7 @@ MODE_CURVES = {"lotter": "rollout_lotter/mse_h", "zero_error": "rollout_zero_err
 
 def over_seeds(metric: str, values) -> Interval:
     """The metric's values over seeds as an Interval on its own scale: the log scale for errors."""
-    low, high = RANGES.get(metric, (0.0, 1.0 if metric in CONTROL_METRICS else math.inf))
+    low, high = RANGES.get(metric, (0.0, math.inf))
     return interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=low == 0.0, at_most=high)
 
 
