@@ -6,9 +6,11 @@
 extrap_start: null
 extrap_from_epoch: 0   # epochs of one-step training before the closed-loop epochs
 # Early stopping on val/loss (Lightning's EarlyStopping, bench.run.callbacks.PlateauStopping): training
-# stops after `patience` validations in a row none of which is `min_delta` (relative: 0.01 = 1%)
+# stops after `patience` validations in a row none of which is `min_delta` (relative: 0.002 = 0.2%)
 # below the best so far. The trainer's step or epoch budget stays the ceiling. Every run is tagged
 # with how it ended (stopping_reason plateau, budget or max_time; converged true for a plateau).
-# null turns it off.
-patience: 5
-min_delta: 0.01
+# null turns it off. 10 validations without a 0.2% improvement: under the earlier 5 without 1%, a
+# PredRNN-V2 given the action that the rule had called converged fell 19-fold when trained on
+# (docs/results.md, "A plateau that holds").
+patience: 10
+min_delta: 0.002
