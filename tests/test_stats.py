@@ -225,7 +225,8 @@ def test_an_error_below_resolution_is_printed_as_a_bound():
     """An error that is exactly 0 on one seed used to fall back to the arithmetic interval: printed as
     centre ± half its range it read 0.0067 ± 0.018 for these three, whose low end is below zero. On
     the log scale, the 0 taken at float32's resolution, it is a range above zero marked as a bound."""
-    from bench.report.tables import cell, over_seeds
+    from bench.report.scales import over_seeds
+    from bench.report.tables import cell
 
     some = stats.interval([0.0, 0.0001, 0.02])
     text = cell("test/mse", some)
@@ -238,3 +239,7 @@ def test_an_error_below_resolution_is_printed_as_a_bound():
     psnr, ssim = over_seeds("test/psnr", [32.5, 42.26]), over_seeds("test/ssim", [0.976, 0.9955])
     assert cell("test/psnr", psnr) == f"{psnr.centre:.4g} (0–{psnr.high:.3g})" and psnr.high == pytest.approx(37.38 + 62.0, abs=0.1)
     assert cell("test/ssim", ssim) == f"{ssim.centre:.4g} ({ssim.low:.3g}–1)" and ssim.low == pytest.approx(0.9858 - 0.124, abs=1e-3)
+    # An error of pixels in [0, 1] is at most 1: predrnn_action's test/mse over two seeds read
+    # 0.0001826 (1.28e-10–261) before the cut
+    mse = over_seeds("test/mse", [0.000557, 5.99e-05])
+    assert cell("test/mse", mse) == f"{mse.centre:.4g} ({mse.low:.3g}–1)" and mse.centre == pytest.approx(math.sqrt(0.000557 * 5.99e-05))

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bench.report.scales import over_seeds
 from bench.report.stats import interval
 
 CURVES = {"test/mse_t": "t (frame)", "rollout/mse_h": "h (step after the context; h = 1 from true frames)"}
@@ -31,9 +32,9 @@ def yscale(values: pd.Series) -> str:
     return "log" if len(values) and values.min() > 0 and values.max() > 10 * values.min() else "linear"
 
 
-def band(axis, table: pd.DataFrame, label: str, **style) -> None:
-    """Centre of a steps x runs table with its 95% confidence band (bench.report.stats.interval)."""
-    rows = [interval(row) for _, row in table.iterrows()]
+def band(axis, table: pd.DataFrame, metric: str, label: str, **style) -> None:
+    """Centre of a steps x runs table of `metric` with its 95% confidence band (bench.report.scales)."""
+    rows = [over_seeds(metric, row) for _, row in table.iterrows()]
     centre = np.array([row.centre for row in rows])
     low = np.array([row.low if not math.isnan(row.low) else row.centre for row in rows])
     high = np.array([row.high if not math.isnan(row.high) else row.centre for row in rows])
@@ -55,7 +56,7 @@ def plot_curves(histories: pd.DataFrame, finished: pd.DataFrame, order: list[str
             ids = finished.run_id[finished.configuration == label]
             points = histories[(histories.key == key) & histories.run_id.isin(ids)]
             if not points.empty:
-                band(axis, points.pivot_table(index="step", columns="run_id", values="value"), label)
+                band(axis, points.pivot_table(index="step", columns="run_id", values="value"), key, label)
         if key == "test/mse_t":
             baseline = histories[histories.key == BASELINE_CURVE].groupby("step")["value"].mean()
             axis.plot(baseline.index, baseline.values, "k--", label="copy-last")
@@ -71,7 +72,7 @@ def plot_headline(finished: pd.DataFrame, order: list[str], keys: list[str], hea
     figure, axis = plt.subplots(figsize=(max(4.5, 0.9 * len(order) + 2.5), 3.8))
     for x, label in enumerate(order):
         values = finished.loc[finished.configuration == label, f"metrics.{headline}"].dropna()
-        centre = interval(values)
+        centre = over_seeds(headline, values)
         error = None if math.isnan(centre.low) else [[centre.centre - centre.low], [centre.high - centre.centre]]
         axis.scatter([x] * len(values), values, color="0.6", s=14, zorder=2)
         axis.errorbar(x, centre.centre, yerr=error, fmt="o", color="C0", capsize=5, zorder=3)

@@ -17,7 +17,7 @@ from bench.tracking.selection import Selection, column, natural, seeded_keys
 
 RESULTS_NOTE = (
     "Errors (MSE, MAE, rollout, cf/mse, cf/sensitivity): geometric mean over seeds with its 95% confidence interval "
-    "(t interval of the mean log error, so it never goes below zero). An error below float32's resolution (2^-46 = "
+    "(t interval of the mean log error, so it never goes below zero; cut at 1, the largest error of pixels in [0, 1]). An error below float32's resolution (2^-46 = "
     f"{ERROR_RESOLUTION:.2g}, every pixel off by float32's epsilon; a 0, as an action-blind model's cf/sensitivity) is taken at it, which makes the value an "
     "upper bound, marked ≤. Shares (control/*): the "
     "arithmetic mean, its interval cut at 0 and 1. PSNR and SSIM: mean ± 95% half-width (t interval), as a range where it is cut "

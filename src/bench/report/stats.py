@@ -42,7 +42,8 @@ class Interval:
     For errors (none negative), the geometric mean and the t interval of the mean log, exponentiated:
     it never goes below zero. A value below ERROR_RESOLUTION is taken at it (`floored` counts them):
     the centre is then an upper bound. Otherwise (PSNR, SSIM, sizes and times, shares) the arithmetic
-    mean and its t interval, cut at 0 where the metric cannot be negative, and at 1 for a share.
+    mean and its t interval, cut at 0 where the metric cannot be negative. Either is cut at the
+    largest value the metric can take (1 for an error of pixels in [0, 1] or a share).
     `low` and `high` are NaN below two values."""
 
     centre: float
@@ -55,7 +56,7 @@ class Interval:
 
 def interval(values, log_scale: bool = True, nonnegative: bool = True, at_most: float = math.inf) -> Interval:
     """The Interval of `values` over seeds: on the log scale if `log_scale` and none is negative;
-    an arithmetic one is cut at `at_most` too (a share: 1)."""
+    either is cut at `at_most` (an error of pixels in [0, 1], a share: 1)."""
     values = pd.Series(np.sort(pd.Series(values, dtype=float).dropna().to_numpy()))  # sorted: the same sums whatever the runs' order
     n = len(values)
     if n == 0:
@@ -67,7 +68,7 @@ def interval(values, log_scale: bool = True, nonnegative: bool = True, at_most: 
     half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * data.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
     low, high = centre - half, centre + half
     if geometric:
-        return Interval(math.exp(centre), math.exp(low), math.exp(high), n, True, floored)
+        return Interval(math.exp(centre), math.exp(low), min(math.exp(high), at_most), n, True, floored)
     if nonnegative and not math.isnan(low):
         low = max(low, 0.0)
     return Interval(centre, low, min(high, at_most) if not math.isnan(high) else high, n, False)

@@ -9,26 +9,14 @@ import math
 import pandas as pd
 
 from bench.report import plots as report_plots
-from bench.report.stats import ERROR_RESOLUTION, Interval, interval
+from bench.report.scales import CONTROL_METRICS, over_seeds
+from bench.report.stats import ERROR_RESOLUTION, Interval
 from bench.report.verdicts import BASELINE, HEADLINE
 from bench.tracking.selection import column, natural
 
 TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
-SIGNED = ("test/psnr", "test/ssim")  # not errors: arithmetic means
-CONTROL_METRICS = ["control/success", "control/random_success", "control/oracle_success"]  # where runs were controlled (bench.control)
-# The values an arithmetic metric can take, at which its interval is cut; any other: at least 0.
-# PSNR is 10 log10(1 / mse) at data range 1: at least 0 dB, as every world's frames and every
-# model's prediction (clipped to [0, pixel_max = 1]) lie in [0, 1], so mse <= 1. SSIM is at most 1.
-RANGES = {"test/psnr": (0.0, math.inf), "test/ssim": (-math.inf, 1.0), **{metric: (0.0, 1.0) for metric in CONTROL_METRICS}}
-NOT_ERRORS = (*SIGNED, "params", "train_time_s", *CONTROL_METRICS)  # arithmetic means: the log scale is for errors
 # The PredNet family is scored in each closed loop (bench.run.metrics.Evaluation); other models have one, rollout/mse_h.
 MODE_CURVES = {"lotter": "rollout_lotter/mse_h", "zero_error": "rollout_zero_error/mse_h"}
-
-
-def over_seeds(metric: str, values) -> Interval:
-    """The metric's values over seeds as an Interval on its own scale: the log scale for errors."""
-    low, high = RANGES.get(metric, (0.0, math.inf))
-    return interval(values, log_scale=metric not in NOT_ERRORS, nonnegative=low == 0.0, at_most=high)
 
 
 def cell(metric: str, centre: Interval) -> str:
@@ -92,7 +80,7 @@ def results(runs: pd.DataFrame, settings: pd.DataFrame, keys: list[str], order: 
         row, text = {"configuration": name, "failed": 0}, {(keys or ["configuration"])[0]: name}
         for metric in (HEADLINE, *subsets):
             values = per_seed_baseline(finished[finished.tags_data == world], BASELINE + metric.removeprefix(HEADLINE))
-            centre = interval(values)
+            centre = over_seeds(metric, values)
             row.update({f"{metric}_centre": centre.centre, f"{metric}_low": centre.low, f"{metric}_high": centre.high} | ({"n": centre.n} if metric == HEADLINE else {}))
             text.update({metric: cell(metric, centre)} | ({"n": str(centre.n)} if metric == HEADLINE else {}))
         numeric.append(row)
