@@ -8,11 +8,13 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from bench.config.paths import config_dir
+from bench.report.scales import NOT_ERRORS
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCUMENTS = [ROOT / "README.md", ROOT / "reports" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -80,6 +82,16 @@ def test_no_committed_report_holds_an_interval_below_zero(report):
     below = [m.group(0) for m in re.finditer(rf"({NUMBER}) ± ({NUMBER})", text) if float(m.group(1)) - float(m.group(2)) < 0]
     below += [m.group(0) for m in re.finditer(rf"\(({NUMBER})–({NUMBER})\)", text) if float(m.group(1)) < 0]
     assert not below, f"intervals below zero: {below[:5]}"
+
+
+@pytest.mark.parametrize("summary", sorted(REPORTS.glob("**/summary.csv")), ids=lambda path: str(path.parent.relative_to(REPORTS)))
+def test_no_committed_error_interval_passes_one(summary):
+    """An error of pixels in [0, 1] is at most 1: an interval that ends past it (test/mse
+    0.0001826 (1.28e-10–261) over two seeds) claims values no model can have."""
+    table = pd.read_csv(summary)
+    errors = [name for name in table.columns if name.endswith("_high") and name.removesuffix("_high") not in NOT_ERRORS]
+    above = [(row.configuration, name, row[name]) for name in errors for _, row in table.iterrows() if row[name] > 1]
+    assert not above, f"error intervals past 1: {above[:5]}"
 
 
 def composed_keys() -> set[str]:
