@@ -287,6 +287,11 @@ def postgres():
         shutil.rmtree(folder, ignore_errors=True)
 
 
+# `mlflow server` without its job runner (MLflow 3's server jobs, which bench does not use): with it,
+# each server starts 7 Huey consumer processes: 47 s of CPU by 20 s after /health here, against 11 s.
+MLFLOW_SERVER_ENV = {"MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+
+
 @pytest.fixture(scope="session")
 def server(postgres, tmp_path_factory):
     """`mlflow server` on PostgreSQL, listening on loopback, artifacts proxied to a folder: (url, artifacts)."""
@@ -297,7 +302,7 @@ def server(postgres, tmp_path_factory):
     url = f"http://127.0.0.1:{port}"
     daemons = Daemons(folder)
     try:
-        daemons.start("server", command, {}, stop=signal.SIGKILL)  # its data is thrown away; SIGTERM takes ~10 s
+        daemons.start("server", command, MLFLOW_SERVER_ENV, stop=signal.SIGKILL)  # its data is thrown away; SIGTERM takes ~10 s
         daemons.wait_for("mlflow server", lambda: healthy(url), seconds=180)  # the first start creates the schema: ~30 s here
         yield url, artifacts
     finally:

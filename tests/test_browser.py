@@ -20,7 +20,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench.tracking.uris import ui_url
-from conftest import QUICK, free_port, run_cli, unavailable
+from conftest import MLFLOW_SERVER_ENV, QUICK, free_port, run_cli, unavailable
 
 pytestmark = pytest.mark.xdist_group("test_browser")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
 
@@ -56,7 +56,7 @@ def ui(tmp_path_factory):
     (run,) = client.search_runs([client.get_experiment_by_name("bench").experiment_id])
     port = free_port()
     command = [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", uri, "--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
-    process = subprocess.Popen(command, cwd=workdir, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
+    process = subprocess.Popen(command, cwd=workdir, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True, env={**os.environ, **MLFLOW_SERVER_ENV})
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 120
@@ -70,7 +70,11 @@ def ui(tmp_path_factory):
         yield url, run
     finally:
         os.killpg(process.pid, signal.SIGTERM)
-        process.wait(timeout=30)
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # its graceful shutdown outlasted 30 s on 2 cores shared with 5 trainings
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=10)
 
 
 def shot(page, name: str) -> None:

@@ -42,9 +42,9 @@ def generated(tmp_path_factory) -> LineTracerDataModule:
 def test_shapes_ranges_and_attributes(generated):
     windows = (TINY["episode_length"] - TINY["seq_len"]) // TINY["stride"] + 1
     assert generated.channels == 1 and generated.action_dim == 2 and generated.dt == 0.02
-    for split, episodes in TINY["episodes"].items():
+    for split, count in TINY["episodes"].items():
         data = generated.splits[split]
-        n = episodes * windows
+        n = count * windows
         assert generated.num_sequences[split] == n
         assert data["frames"].shape == (n, TINY["seq_len"], 1, 8, 12)
         assert data["actions"].shape == (n, TINY["seq_len"], 2)
