@@ -15,8 +15,12 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from bench.run.app import prepare
+from omegaconf import OmegaConf
+
 from bench.errors import ConfigError
+from bench.evaluate import apply_overrides
+from bench.run.app import prepare
+from bench.run.cores import SharedCores
 from conftest import QUICK, run_cli
 
 
@@ -76,17 +80,34 @@ def test_afa_run_logs_everything(workdir):
         assert torch.equal(value, best[f"model.{key}"]), key
     assert f"/#/experiments/{run.info.experiment_id}/runs/{run.info.run_id}?workflowType=machine_learning" in result.stdout
 
-    # The logged model on another draw of its world, as a new run pointing at this one.
-    again = run_cli([run.info.run_id, "data.seed=7"], workdir, module="bench.evaluate")
+    # The logged model on another draw of its world, as a new run pointing at this one, beside a run
+    # (this test's slot): it takes its share of the cores as a training run does, not every core.
+    with SharedCores(None):
+        again = run_cli([run.info.run_id, "data.seed=7"], workdir, module="bench.evaluate")
     assert again.returncode == 0, again.stderr[-3000:]
     (evaluated,) = client.search_runs([run.info.experiment_id], f"tags.evaluates_run = '{run.info.run_id}'")
     assert evaluated.data.params["data.seed"] == "7" and evaluated.data.tags["data_hash"] != tags["data_hash"]
+    assert "bench runs on this machine" in evaluated.data.tags["torch_threads_why"]
     assert "config_hash" not in evaluated.data.tags and evaluated.data.metrics["test/mse"] > 0
     refused = run_cli([run.info.run_id, "model.num_gu=4"], workdir, module="bench.evaluate")
     assert refused.returncode == 2 and refused.stderr.strip().splitlines()[-1].startswith("error: 'model.num_gu=4': only KEY=VALUE overrides of data.* and eval.*")
     tiny = [run.info.run_id, "data.height=1", "data.width=1", "data.seq_len=2", "eval.context=1", "eval.horizon=1"]  # one sequence: nothing to split
     tiny = run_cli(tiny, workdir, module="bench.evaluate")
     assert tiny.returncode == 2 and tiny.stderr.strip().splitlines()[-1].startswith("error: data.num_sequences."), tiny.stderr[-2000:]
+
+
+def test_an_evaluation_takes_threads_n_or_this_machines_share_not_the_trained_runs():
+    """The trained run's threads chose its own machine's share; an evaluation takes threads=N, or
+    its share here (bench.run.cores). A bad N is refused in one line."""
+    trained = OmegaConf.create({"threads": 3, "data": {"seed": 0}, "eval": {"horizon": 8}})
+    cfg = trained.copy()
+    apply_overrides(cfg, ["data.seed=7"])
+    assert cfg.threads is None and cfg.data.seed == 7
+    cfg = trained.copy()
+    apply_overrides(cfg, ["threads=2"])
+    assert cfg.threads == 2
+    with pytest.raises(ConfigError, match=r"threads=0 is invalid: use a whole number of torch threads"):
+        apply_overrides(trained.copy(), ["threads=0"])
 
 
 def test_trainer_arguments_need_no_plus_and_max_steps_ends_with_a_validation(workdir):

@@ -17,6 +17,7 @@ from mlflow import MlflowClient
 from bench.config.components import build
 from bench.control.loop import act, control, first_of_each, outcome, plan_config, play, references
 from bench.control.planner import CEM, frame_cost
+from bench.run.cores import SharedCores
 from bench.tracking.selection import EPISODES_ARTIFACT
 from data import SettingError
 from data.control import ActionSpace, ControlEpisode, drawn
@@ -129,11 +130,13 @@ def test_a_logged_model_plans_as_a_run_of_its_own(workdir, monkeypatch):
     assert trained.returncode == 0, trained.stderr[-3000:]
     client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")  # absolute: MLflow caches a store by its URI
     (run,) = client.search_runs([client.get_experiment_by_name("bench").experiment_id])
-    result = run_cli([run.info.run_id, "plan.episodes=3", "plan.samples=16", "plan.elites=4"], workdir, module="bench.control")
+    with SharedCores(None):  # a run beside it: the planner takes its share of the cores, as a training run does
+        result = run_cli([run.info.run_id, "plan.episodes=3", "plan.samples=16", "plan.elites=4"], workdir, module="bench.control")
     assert result.returncode == 0, result.stderr[-3000:]
     assert "oracle  success 1.00" in result.stdout
     (controlled,) = client.search_runs([run.info.experiment_id], f"tags.controls_run = '{run.info.run_id}'")
     assert controlled.info.status == "FINISHED" and controlled.data.tags["distance_unit"] == "cells"
+    assert "bench runs on this machine" in controlled.data.tags["torch_threads_why"]
     metrics = controlled.data.metrics
     for key in ("control/success", "control/final_distance", "control/plan_s", "control/random_success", "control/oracle_success", "control/oracle_final_distance"):
         assert key in metrics, key

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from bench.run.app import prepare
+from bench.perf import harness
 from bench.perf.cli import main, parse
 from bench.perf.render import TARGETS, markdown
 from bench.perf.workloads import SIZES, Peak, build, size_config
@@ -125,17 +126,39 @@ def test_the_port_is_timed_in_turn_with_prednet_and_feeds_its_target(tmp_path):
 
 
 def test_runs_started_together_are_timed_against_the_same_runs_in_sequence(tmp_path):
-    """--quick: 2 tiny runs in sequence and together, and (--concurrency-fixed) together at torch's
-    default threads each; every run finishes, the rows feed the target and the table."""
-    report = main(["--quick", "--sections", "concurrency", "--concurrency-fixed", "--out", str(tmp_path)])
-    shared, fixed = report["concurrency"]
-    assert (shared["runs"], shared["threads"]) == (2, "shared") and fixed["threads"].startswith("threads=")
-    assert shared["finished"] == fixed["finished"] == 4 and fixed["sequence_s"] == shared["sequence_s"]  # one sequence for both
+    """--quick: 2 tiny runs in sequence and together, for real; every run finishes, the row feeds
+    the target and the table."""
+    report = main(["--quick", "--sections", "concurrency", "--out", str(tmp_path)])
+    (shared,) = report["concurrency"]
+    assert (shared["runs"], shared["threads"], shared["finished"]) == (2, "shared", 4)
     assert shared["throughput"] == shared["sequence_s"] / shared["together_s"] > 0
     (target,) = [t for t in report["targets"] if t["target"] == "concurrent_throughput"]
-    assert target["value"] == shared["throughput"]  # the shared rows only
+    assert target["value"] == shared["throughput"]
     text = (tmp_path / "perf.md").read_text()
     assert "## Runs started together (`python -m bench model=afa trainer.max_steps=4 data.num_sequences=" in text and "| 2 | shared |" in text
+
+
+def test_runs_at_fixed_threads_reuse_the_sequence_and_stay_out_of_the_target(tmp_path, monkeypatch):
+    """--concurrency-fixed: each count is started together once more with threads=<torch's default>
+    on every run, against the shared mode's sequence (a run alone takes torch's default either way);
+    the target reads the shared rows only. The runs are stood in for: the real ones are above."""
+    calls = []
+
+    def runs_wall(count, together, overrides):
+        calls.append((count, together, [o for o in overrides if o.startswith("threads=")]))
+        return (10.0 * count if not together else 4.0 * count + len(calls)), count
+
+    monkeypatch.setattr(harness, "runs_wall", runs_wall)
+    report = main(["--quick", "--sections", "concurrency", "--concurrency", "1,2", "--concurrency-fixed", "--out", str(tmp_path)])
+    fixed = f"threads={torch.get_num_threads()}"
+    assert calls == [(1, False, []), (1, True, []), (1, True, [fixed]), (2, False, []), (2, True, []), (2, True, [fixed])]
+    rows = report["concurrency"]
+    assert [(row["runs"], row["threads"]) for row in rows] == [(1, "shared"), (1, fixed), (2, "shared"), (2, fixed)]
+    assert rows[0]["sequence_s"] == rows[1]["sequence_s"] == 10.0 and rows[2]["sequence_s"] == rows[3]["sequence_s"] == 20.0
+    assert [row["together_s"] for row in rows] == [6.0, 7.0, 13.0, 14.0] and all(row["finished"] == 2 * row["runs"] for row in rows)
+    (target,) = [t for t in report["targets"] if t["target"] == "concurrent_throughput"]
+    assert target["value"] == rows[2]["throughput"] == 20.0 / 13.0  # the shared row of more than one run
+    assert f"| 2 | {fixed} |" in (tmp_path / "perf.md").read_text()
 
 
 @pytest.mark.parametrize("groups, transposed", [(30, False), (1, False), (1, True)])

@@ -8,8 +8,9 @@ another setting of its world, as a new run that points at the first (tag `evalua
     MLFLOW_TRACKING_URI=http://mlflow.lab:5000 python -m bench.evaluate RUN_ID
 
 Overrides are keys of the trained run's config under data. and eval.; the weights are fixed, so
-every other key is refused. The store is --tracking-uri, else $MLFLOW_TRACKING_URI, else
-sqlite:///mlflow.db (the default of `python -m bench`).
+every other key is refused, but threads=N (the evaluation, like a training run, otherwise takes its
+share of this machine's cores: bench.run.cores). The store is --tracking-uri, else
+$MLFLOW_TRACKING_URI, else sqlite:///mlflow.db (the default of `python -m bench`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from bench.config.components import build, check_settings, set_up
 from bench.config.identity import redact
 from bench.errors import ConfigError
 from bench.run.fitting import log_artifacts, print_results, test, tester
+from bench.run.cores import SharedCores
 from bench.run.metrics import Evaluation
 from bench.run.task import PredictionTask
 from bench.tracking import lineage
@@ -40,14 +42,19 @@ OVERRIDABLE = ("data.", "eval.")
 
 def apply_overrides(cfg, overrides: list[str]) -> None:
     """KEY=VALUE onto the trained run's config (OmegaConf's dotlist: YAML values), for existing
-    data./eval. keys only."""
+    data./eval. keys and threads only. The trained run's threads chose its own machine's share, so
+    they are not kept: threads=N here, or this machine's share."""
+    cfg.threads = None
     for override in overrides:
         key, equals, _ = override.partition("=")
-        if not equals or not key.startswith(OVERRIDABLE):
-            raise ConfigError(f"{override!r}: only KEY=VALUE overrides of data.* and eval.* keys apply to a trained model (its weights are fixed)")
+        if not equals or not (key.startswith(OVERRIDABLE) or key == "threads"):
+            raise ConfigError(f"{override!r}: only KEY=VALUE overrides of data.* and eval.* keys (and threads=N) apply to a trained model (its weights are fixed)")
         if OmegaConf.select(cfg, key, default=KeyError) is KeyError:
             raise ConfigError(f"{key} is not a key of the trained run's config: check the spelling against its config.yaml artifact")
     cfg.merge_with_dotlist(list(overrides))
+    threads = cfg.threads
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ConfigError(f"threads={threads!r} is invalid: use a whole number of torch threads (1 or more), or leave it out for this machine's share")
 
 
 def load_logged(run_id: str, uri: str, overrides: list[str]):
@@ -74,32 +81,34 @@ def load_logged(run_id: str, uri: str, overrides: list[str]):
 
 def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     client, source, model_uri, cfg, model = load_logged(run_id, uri, overrides)
-    datamodule = build("data", cfg.data)
-    check_settings(cfg, datamodule, model)
-    set_up(datamodule)
-    task = PredictionTask(model, None, Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets))
-    trainer = tester(cfg, logger=False, callbacks=[], enable_progress_bar=False, enable_checkpointing=False)
+    with SharedCores(cfg.threads) as cores:  # a slot of the machine's cores, as a training run holds one (bench.run.cores)
+        datamodule = build("data", cfg.data)
+        check_settings(cfg, datamodule, model)
+        set_up(datamodule)
+        task = PredictionTask(model, None, Evaluation(datamodule.seq_len, cfg.eval.context, cfg.eval.horizon, datamodule.subsets))
+        trainer = tester(cfg, logger=False, callbacks=[cores], enable_progress_bar=False, enable_checkpointing=False)
 
-    known = source.data.tags
-    tags = {key: known[key] for key in ("model", "data") if key in known} | {"seed": str(cfg.data.get("seed", known.get("seed", "")))}
-    tags |= {"data_hash": datamodule.data_hash, **source_tags(("bench.evaluate", *run_modules(cfg)[1:])), "evaluates_run": run_id, "evaluated_model": model_uri}
-    tags |= {"evaluate_overrides": " ".join(overrides)} if overrides else {}
-    run_id_new = client.create_run(source.info.experiment_id, run_name=f"eval-{source.info.run_name}", tags=tags).info.run_id
-    try:
-        log_config(client, run_id_new, cfg)
-        client.log_inputs(run_id_new, datasets=lineage.dataset_inputs(tags.get("data", "data"), OmegaConf.to_container(cfg.data), datamodule, splits=("test",)))
-        task.eval()
-        scalars, curves = test(trainer, task, datamodule)
-        log_results(client, run_id_new, scalars, curves)
-        log_artifacts(client, run_id_new, model, datamodule, curves)
-    except BaseException:
-        client.set_terminated(run_id_new, "FAILED")
-        raise
-    client.set_terminated(run_id_new, "FINISHED")
-    print(f"evaluated {model_uri} of run {run_id} as run {run_id_new}", flush=True)
-    trained = f"{known.get('config_hash', '?')} (the trained run's)"
-    print_results(scalars, {**tags, "config_hash": trained}, where_to_view(uri, source.info.experiment_id, run_id_new))
-    return scalars
+        known = source.data.tags
+        tags = {key: known[key] for key in ("model", "data") if key in known} | {"seed": str(cfg.data.get("seed", known.get("seed", "")))}
+        tags |= {"data_hash": datamodule.data_hash, **source_tags(("bench.evaluate", *run_modules(cfg)[1:])), "evaluates_run": run_id, "evaluated_model": model_uri}
+        tags |= {"evaluate_overrides": " ".join(overrides)} if overrides else {}
+        tags |= {"torch_threads": str(cores.threads), "torch_threads_why": cores.why}
+        run_id_new = client.create_run(source.info.experiment_id, run_name=f"eval-{source.info.run_name}", tags=tags).info.run_id
+        try:
+            log_config(client, run_id_new, cfg)
+            client.log_inputs(run_id_new, datasets=lineage.dataset_inputs(tags.get("data", "data"), OmegaConf.to_container(cfg.data), datamodule, splits=("test",)))
+            task.eval()
+            scalars, curves = test(trainer, task, datamodule)
+            log_results(client, run_id_new, scalars, curves)
+            log_artifacts(client, run_id_new, model, datamodule, curves)
+        except BaseException:
+            client.set_terminated(run_id_new, "FAILED")
+            raise
+        client.set_terminated(run_id_new, "FINISHED")
+        print(f"evaluated {model_uri} of run {run_id} as run {run_id_new}", flush=True)
+        trained = f"{known.get('config_hash', '?')} (the trained run's)"
+        print_results(scalars, {**tags, "config_hash": trained}, where_to_view(uri, source.info.experiment_id, run_id_new))
+        return scalars
 
 
 def run_command(prog: str, doc: str, action, run_help: str, metavar: str, overrides_help: str, argv: list[str] | None, target: str = "RUN_ID") -> None:

@@ -26,7 +26,7 @@ from __future__ import annotations
 import functools
 import importlib.metadata
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +42,7 @@ from bench.control.planner import CEM, frame_cost, model_costs, simulator_costs
 from bench.errors import ConfigError
 from bench.evaluate import load_logged, run_command
 from bench.run import figures, ranks
+from bench.run.cores import SharedCores
 from bench.tracking.provenance import run_modules, source_tags
 from bench.tracking.selection import EPISODE_FIELDS, EPISODES_ARTIFACT
 from bench.tracking.store import RetryingClient, ensure_experiment, latest_run, log_config, log_results
@@ -101,6 +102,13 @@ def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: 
         "success": distance <= episode.tolerance, "distance": distance, "plan_s": plan_s, "tied": tied, "redrawn": episode.redrawn,
         "frames": frames, "actions": executed, "goal": episode.goal,
     }  # fmt: skip
+
+
+def recounted(cores: SharedCores, episodes: Callable[[], Iterable[ControlEpisode]]) -> Iterator[ControlEpisode]:
+    """The episodes, each played at this process's share of the cores as it is then."""
+    for episode in episodes():
+        cores.recount()
+        yield episode
 
 
 def play(episodes: Iterable[ControlEpisode], planners: tuple[str, ...], model, cem: CEM, space, plan) -> dict[str, list[dict]]:
@@ -173,49 +181,51 @@ def references(cfg_data, plan, episodes: Callable[[], Iterable[ControlEpisode]],
 def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
     plan = plan_config(overrides)
     client, source, model_uri, cfg, model = load_logged(run_id, uri, [])
-    datamodule = build("data", cfg.data)
-    world = source.data.tags.get("data", "this world")
-    if not hasattr(datamodule, "control_episodes"):
-        raise ConfigError(f"data={world} has no control episodes: a world needs control_episodes() for bench.control (data/control.py; minimal, push and linetracer have them)")
-    model.eval()
-    episodes = functools.partial(datamodule.control_episodes, plan.episodes, plan.context, plan.horizon, plan.seed, plan.split)
-    cem, space = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing), datamodule.action_space
-    planned = play(episodes(), ("model",), model, cem, space, plan)["model"]
-    shared, entry = references(cfg.data, plan, episodes, cem, space)
-    outcomes = {"model": outcome(planned), **shared}
+    with SharedCores(cfg.threads) as cores:  # a slot of the machine's cores, as a training run holds one (bench.run.cores)
+        datamodule = build("data", cfg.data)
+        world = source.data.tags.get("data", "this world")
+        if not hasattr(datamodule, "control_episodes"):
+            raise ConfigError(f"data={world} has no control episodes: a world needs control_episodes() for bench.control (data/control.py; minimal, push and linetracer have them)")
+        model.eval()
+        episodes = functools.partial(recounted, cores, functools.partial(datamodule.control_episodes, plan.episodes, plan.context, plan.horizon, plan.seed, plan.split))
+        cem, space = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing), datamodule.action_space
+        planned = play(episodes(), ("model",), model, cem, space, plan)["model"]
+        shared, entry = references(cfg.data, plan, episodes, cem, space)
+        outcomes = {"model": outcome(planned), **shared}
 
-    scalars = {}
-    for planner, result in outcomes.items():
-        prefix = "control/" if planner == "model" else f"control/{planner}_"
-        scalars[f"{prefix}success"] = float(result["success"].double().mean())
-        scalars[f"{prefix}final_distance"] = float(result["distance"].mean())
-        if planner != "random":
-            scalars[f"{prefix}plan_s"] = float(result["plan_s"].mean()) if len(result["plan_s"]) else 0.0
-    steps = sum(len(r["plan_s"]) for r in planned)
-    scalars["control/tied_share"] = sum(r["tied"] for r in planned) / steps if steps else 0.0  # 1: the model ignores the action
-    scalars["control/redrawn_episodes"] = float(sum(r["redrawn"] for r in planned))
+        scalars = {}
+        for planner, result in outcomes.items():
+            prefix = "control/" if planner == "model" else f"control/{planner}_"
+            scalars[f"{prefix}success"] = float(result["success"].double().mean())
+            scalars[f"{prefix}final_distance"] = float(result["distance"].mean())
+            if planner != "random":
+                scalars[f"{prefix}plan_s"] = float(result["plan_s"].mean()) if len(result["plan_s"]) else 0.0
+        steps = sum(len(r["plan_s"]) for r in planned)
+        scalars["control/tied_share"] = sum(r["tied"] for r in planned) / steps if steps else 0.0  # 1: the model ignores the action
+        scalars["control/redrawn_episodes"] = float(sum(r["redrawn"] for r in planned))
 
-    known = source.data.tags
-    tags = {key: known[key] for key in ("model", "data", "seed") if key in known}
-    tags |= {**source_tags(("bench.control.loop", *run_modules(cfg)[1:])), "controls_run": run_id, "evaluated_model": model_uri, "distance_unit": datamodule.distance_unit, "control_references": entry}
-    new_id = client.create_run(source.info.experiment_id, run_name=f"control-{source.info.run_name}", tags=tags).info.run_id
-    try:
-        log_config(client, new_id, OmegaConf.merge(cfg, {"plan": plan}))
-        log_results(client, new_id, scalars, {})
-        client.log_text(new_id, episodes_table(planned, shared).to_csv(index=False), EPISODES_ARTIFACT)
-        shown = [(f"{'success' if r['success'] else 'failure'} (episode {i})", r) for i, r in first_of_each(planned)]
-        if shown:
-            client.log_figure(new_id, figures.control_strips(shown, space), "control_strips.png")
-    except BaseException:
-        client.set_terminated(new_id, "FAILED")
-        raise
-    client.set_terminated(new_id, "FINISHED")
-    print(f"controlled with {model_uri} of run {run_id} as run {new_id}: {plan.episodes} episodes, goal {plan.horizon} steps ahead", flush=True)
-    for planner in PLANNERS:
-        prefix = "control/" if planner == "model" else f"control/{planner}_"
-        print(f"  {planner:<7} success {scalars[prefix + 'success']:.2f}  final distance {scalars[prefix + 'final_distance']:.2f} {datamodule.distance_unit}", flush=True)
-    print(f"view it: {where_to_view(uri, source.info.experiment_id, new_id)}", flush=True)
-    return scalars
+        known = source.data.tags
+        tags = {key: known[key] for key in ("model", "data", "seed") if key in known}
+        tags |= {**source_tags(("bench.control.loop", *run_modules(cfg)[1:])), "controls_run": run_id, "evaluated_model": model_uri, "distance_unit": datamodule.distance_unit, "control_references": entry}
+        tags |= {"torch_threads": ",".join(map(str, sorted(cores.used))), "torch_threads_why": cores.why}
+        new_id = client.create_run(source.info.experiment_id, run_name=f"control-{source.info.run_name}", tags=tags).info.run_id
+        try:
+            log_config(client, new_id, OmegaConf.merge(cfg, {"plan": plan}))
+            log_results(client, new_id, scalars, {})
+            client.log_text(new_id, episodes_table(planned, shared).to_csv(index=False), EPISODES_ARTIFACT)
+            shown = [(f"{'success' if r['success'] else 'failure'} (episode {i})", r) for i, r in first_of_each(planned)]
+            if shown:
+                client.log_figure(new_id, figures.control_strips(shown, space), "control_strips.png")
+        except BaseException:
+            client.set_terminated(new_id, "FAILED")
+            raise
+        client.set_terminated(new_id, "FINISHED")
+        print(f"controlled with {model_uri} of run {run_id} as run {new_id}: {plan.episodes} episodes, goal {plan.horizon} steps ahead", flush=True)
+        for planner in PLANNERS:
+            prefix = "control/" if planner == "model" else f"control/{planner}_"
+            print(f"  {planner:<7} success {scalars[prefix + 'success']:.2f}  final distance {scalars[prefix + 'final_distance']:.2f} {datamodule.distance_unit}", flush=True)
+        print(f"view it: {where_to_view(uri, source.info.experiment_id, new_id)}", flush=True)
+        return scalars
 
 
 def first_of_each(done: list[dict]) -> list[tuple[int, dict]]:
