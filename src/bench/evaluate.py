@@ -92,7 +92,7 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
         tags = {key: known[key] for key in ("model", "data") if key in known} | {"seed": str(cfg.data.get("seed", known.get("seed", "")))}
         tags |= {"data_hash": datamodule.data_hash, **source_tags(("bench.evaluate", *run_modules(cfg)[1:])), "evaluates_run": run_id, "evaluated_model": model_uri}
         tags |= {"evaluate_overrides": " ".join(overrides)} if overrides else {}
-        tags |= {"torch_threads": str(cores.threads), "torch_threads_why": cores.why}
+        tags |= {"torch_threads_why": cores.why}
         run_id_new = client.create_run(source.info.experiment_id, run_name=f"eval-{source.info.run_name}", tags=tags).info.run_id
         try:
             log_config(client, run_id_new, cfg)
@@ -100,6 +100,7 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
             task.eval()
             scalars, curves = test(trainer, task, datamodule)
             log_results(client, run_id_new, scalars, curves)
+            client.set_tag(run_id_new, "torch_threads", ",".join(map(str, sorted(cores.used))))  # more than one if runs beside it came or went
             log_artifacts(client, run_id_new, model, datamodule, curves)
         except BaseException:
             client.set_terminated(run_id_new, "FAILED")

@@ -23,7 +23,6 @@ $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db.
 
 from __future__ import annotations
 
-import functools
 import importlib.metadata
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -104,13 +103,6 @@ def act(episode: ControlEpisode, planner: str, model, cem: CEM, space, horizon: 
     }  # fmt: skip
 
 
-def recounted(cores: SharedCores, episodes: Callable[[], Iterable[ControlEpisode]]) -> Iterator[ControlEpisode]:
-    """The episodes, each played at this process's share of the cores as it is then."""
-    for episode in episodes():
-        cores.recount()
-        yield episode
-
-
 def play(episodes: Iterable[ControlEpisode], planners: tuple[str, ...], model, cem: CEM, space, plan) -> dict[str, list[dict]]:
     """Each planner on each episode, from the same state and with the same draws (episode i's
     generator is seeded by (plan.seed, i)). The episodes come one at a time and each is closed
@@ -187,7 +179,12 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
         if not hasattr(datamodule, "control_episodes"):
             raise ConfigError(f"data={world} has no control episodes: a world needs control_episodes() for bench.control (data/control.py; minimal, push and linetracer have them)")
         model.eval()
-        episodes = functools.partial(recounted, cores, functools.partial(datamodule.control_episodes, plan.episodes, plan.context, plan.horizon, plan.seed, plan.split))
+
+        def episodes() -> Iterator[ControlEpisode]:  # each played at this process's share of the cores as it is then
+            for episode in datamodule.control_episodes(plan.episodes, plan.context, plan.horizon, plan.seed, plan.split):
+                cores.recount()
+                yield episode
+
         cem, space = CEM(plan.samples, plan.iterations, plan.elites, plan.smoothing), datamodule.action_space
         planned = play(episodes(), ("model",), model, cem, space, plan)["model"]
         shared, entry = references(cfg.data, plan, episodes, cem, space)
