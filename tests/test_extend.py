@@ -46,9 +46,10 @@ def test_the_rule_is_replayed_on_the_validations_the_checkpoint_has_seen():
 
 
 def test_a_sweep_continued_to_a_larger_budget_equals_one_trained_straight_through(tmp_path):
-    """Two epochs, continued to four by bench.extend, give the test error of four epochs in one run:
-    the continuation resumes the old run's last.ckpt, holds its first two validations and says
-    which run it extends; a setting that changes what is trained is refused in one line."""
+    """Two epochs, continued to three by bench.extend and that continuation to four, give the test
+    error of four epochs in one run: each continuation resumes the run before it from its last.ckpt,
+    holds its validations and says which run it extends; a setting that changes what is trained is
+    refused in one line."""
     sweep_dir, straight_dir = tmp_path / "sweep", tmp_path / "straight"
     sweep_dir.mkdir(), straight_dir.mkdir()
     first = run_cli(["-m", *TWO_EPOCHS], sweep_dir)
@@ -62,14 +63,20 @@ def test_a_sweep_continued_to_a_larger_budget_equals_one_trained_straight_throug
     client, found = runs(sweep_dir)
     (old,) = [run for run in found if run.data.tags.get("sweep_parent") != "true"]
     sweep_id = old.data.tags["sweep_id"]
-    extended = run_cli([sweep_id, "trainer.max_epochs=4"], sweep_dir, module="bench.extend")
+    extended = run_cli([sweep_id, "trainer.max_epochs=3"], sweep_dir, module="bench.extend")
     assert extended.returncode == 0, extended.stderr[-2000:]
     assert f"{old.info.run_id}: continued as run" in extended.stdout and "resuming MLflow run" in extended.stdout + extended.stderr
+    (middle,) = [r for r in runs(sweep_dir)[1] if r.data.tags.get("extends_run") == old.info.run_id]
+    assert middle.info.status == "FINISHED" and middle.data.tags["extends_step"] == old.data.tags["stopped_step"]
+    assert middle.data.tags["sweep_id"] != sweep_id  # the continuation is a sweep of its own, reported as one
 
-    (new,) = [r for r in runs(sweep_dir)[1] if r.data.tags.get("extends_run") == old.info.run_id]
-    assert new.info.status == "FINISHED" and new.data.tags["extends_step"] == old.data.tags["stopped_step"]
+    # and that sweep continued in turn (a budget raised twice), its own budget override replaced
+    again = run_cli([middle.data.tags["sweep_id"], "trainer.max_epochs=4"], sweep_dir, module="bench.extend")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert f"{middle.info.run_id}: continued as run" in again.stdout and f"{old.info.run_id}:" not in again.stdout
+    (new,) = [r for r in runs(sweep_dir)[1] if r.data.tags.get("extends_run") == middle.info.run_id]
+    assert new.info.status == "FINISHED" and new.data.tags["extends_step"] == middle.data.tags["stopped_step"]
     assert int(new.data.tags["stopped_step"]) == 2 * int(old.data.tags["stopped_step"]) and new.data.params["trainer.max_epochs"] == "4"
-    assert new.data.tags["sweep_id"] != sweep_id  # the continuation is a sweep of its own, reported as one
     old_val, new_val = ([m.value for m in sorted(client.get_metric_history(r.info.run_id, "val/loss"), key=lambda m: m.step)] for r in (old, new))
     assert len(new_val) == 4 and new_val[:2] == old_val
     (reference,) = runs(straight_dir)[1]

@@ -9,8 +9,10 @@ extrap_from_epoch: 0   # epochs of one-step training before the closed-loop epoc
 # stops after `patience` validations in a row none of which is `min_delta` (relative: 0.002 = 0.2%)
 # below the best so far. The trainer's step or epoch budget stays the ceiling. Every run is tagged
 # with how it ended (stopping_reason plateau, budget or max_time; converged true for a plateau).
-# null turns it off. 10 validations without a 0.2% improvement: under the earlier 5 without 1%, a
-# PredRNN-V2 given the action that the rule had called converged fell 19-fold when trained on
-# (docs/results.md, "A plateau that holds").
-patience: 10
+# null turns it off. 30 validations without a 0.2% improvement: under 10, PredRNN-V2 given the
+# action stopped on a shelf (it had not yet learned the wrap-around), and trained on, its test/mse
+# fell 28-fold (0.00112 to 4.0e-05 by epoch 200, still falling). The longest stretch without an
+# improvement that a run later broke was 15 validations (that run), and 8-9 (of the 10 allowed) in
+# afa, concat, prednet and predrnn (docs/results.md, "A plateau that holds").
+patience: 30
 min_delta: 0.002

@@ -1,7 +1,7 @@
 """`python -m bench.extend SWEEP KEY=VALUE ...`: a finished sweep's runs trained on under another
 stopping rule or budget, each from its last checkpoint, as the sweep `SWEEP` + the overrides.
 
-    python -m bench.extend model_comparison train.patience=10 train.min_delta=0.002
+    python -m bench.extend model_comparison train.patience=30 train.min_delta=0.002
     python -m bench.extend model_comparison-20261220-212842-ab12 trainer.max_epochs=400
 
 Early stopping decides only when training stops: up to the old run's end, a run under a rule that
@@ -15,8 +15,10 @@ and its training curves and checkpoints up to that step, with the rule's state r
 val/loss seen by then (bench.report.stats.replay), tagged `extends_run`; then the sweep's own
 command runs with the overrides, and the harness resumes each such run as it resumes a killed one.
 A run the new rule would have stopped before that checkpoint, a copy-last run (nothing to train)
-and a run of other code are not continued: the sweep trains them anew. A run continued from a
-resumed checkpoint matches one trained straight through to about 1e-6 (tests/test_extend.py).
+and a run of other code are not continued: the sweep trains them anew. The continuations' sweep
+can be extended in turn (a budget raised again): each continuation is continued from its end. A
+run continued from a resumed checkpoint matches one trained straight through to about 1e-6
+(tests/test_extend.py).
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ SWEEP_TAGS = ("sweep_id", "sweep_job", "overrides", "job_dir", "mlflow.parentRun
 
 def check_overrides(overrides: list[str]) -> None:
     if not overrides:
-        raise ConfigError(f"give the new rule or budget as KEY=VALUE, e.g. train.patience=10 train.min_delta=0.002 (keys: {', '.join(EXTENDABLE)})")
+        raise ConfigError(f"give the new rule or budget as KEY=VALUE, e.g. train.patience=30 train.min_delta=0.002 (keys: {', '.join(EXTENDABLE)})")
     for override in overrides:
         key, equals, _ = override.partition("=")
         if not equals or key not in EXTENDABLE:
@@ -146,10 +148,14 @@ def extend(target: str, overrides: list[str], uri: str) -> None:
         raise ConfigError(f"SWEEP={target!r}: {error}") from None
     if not chosen.command:
         raise ConfigError(f"SWEEP={target!r} is no sweep (an experiment's runs have no command to rerun): name a sweep id or a preset with a sweep")
-    runs = chosen.runs[(chosen.runs.status == "FINISHED") & (selection.column(chosen.runs, "tags.extends_run") == "")]
+    # a continuation is continued again like any run (a budget raised twice), but not a run whose
+    # continuation the sweep holds as well
+    continued = set(selection.column(chosen.runs, "tags.extends_run"))
+    runs = chosen.runs[(chosen.runs.status == "FINISHED") & ~chosen.runs.run_id.isin(continued)]
     for run_id in runs.run_id:
         print(continue_run(client, client.get_run(run_id), overrides), flush=True)
-    command = [*shlex.split(chosen.command)[3:], *overrides]  # after `python -m bench`
+    keys = {override.partition("=")[0] for override in overrides}  # a continuation's sweep names them already
+    command = [arg for arg in shlex.split(chosen.command)[3:] if arg.partition("=")[0] not in keys] + overrides  # after `python -m bench`
     print(f"running: python -m bench {shlex.join(command)}", flush=True)
     raise SystemExit(subprocess.run([sys.executable, "-m", "bench", *command], check=False).returncode)
 
