@@ -148,12 +148,15 @@ def test_sigterm_ends_a_sweep_as_an_interrupt_and_its_parent_run_killed(workdir)
     """SIGTERM (kill, scancel) to a sweep used to end the process at once, its parent run RUNNING
     for good. Now it ends as ^C does: the second of two sweeps of one configuration, waiting for
     the first's lock, exits non-zero with its parent KILLED; the first, stopped mid-fit, too, and
-    its job's run is FAILED (Lightning's handler runs first and ends the fit)."""
+    its job's run is FAILED (Lightning's handler runs first and ends the fit). A joblib sweep's job
+    runs in a worker that the interrupted sweep kills with SIGKILL, so no handler of its own runs:
+    its run stayed RUNNING; now the sweep marks it FAILED, its lock being free."""
     long = [arg for arg in QUICK if not arg.startswith("trainer.max_epochs")] + ["trainer.max_epochs=100000", "trainer.limit_train_batches=1", "train.patience=null"]  # trains until stopped
     command = [sys.executable, "-m", "bench", "-m", "model=prednet", "seed=0", *long]
-    logs = [workdir / f"sweep{i}.log" for i in (1, 2)]
+    in_workers = [sys.executable, "-m", "bench", "-m", "model=afa", "seed=0", *long, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"]
+    logs = [workdir / f"sweep{i}.log" for i in (1, 2, 3)]
 
-    def start(log):
+    def start(log, command):
         with open(log, "w") as handle:
             return subprocess.Popen(command, cwd=workdir, stdout=handle, stderr=subprocess.STDOUT, text=True)
 
@@ -163,18 +166,19 @@ def test_sigterm_ends_a_sweep_as_an_interrupt_and_its_parent_run_killed(workdir)
             assert process.poll() is None and time.monotonic() < deadline, f"{what}: " + "".join(log.read_text()[-2000:] for log in logs if log.exists())
             time.sleep(0.2)
 
-    first = start(logs[0])
+    first, joblib = start(logs[0], command), start(logs[2], in_workers)
     wait_until("the first sweep's job trains", lambda: "epoch 1/" in logs[0].read_text(), first)
-    second = start(logs[1])
+    second = start(logs[1], command)
     wait_until("the second waits for the lock", lambda: "is running in another process; waiting for it" in logs[1].read_text(), second)
-    for process in (second, first):
-        process.send_signal(signal.SIGTERM)
-        assert process.wait(timeout=120) not in (0, -signal.SIGTERM), logs[0].read_text()[-2000:]
+    wait_until("the joblib sweep's job trains", lambda: "epoch 1/" in logs[2].read_text(), joblib)
+    for process in (second, first, joblib):
+        process.send_signal(signal.SIGTERM)  # the sweep's own process only, as `kill PID` does
+        assert process.wait(timeout=120) not in (0, -signal.SIGTERM), "".join(log.read_text()[-2000:] for log in logs)
     everything = runs(workdir)
     parents = [run for run in everything if run.data.tags.get("sweep_parent") == "true"]
-    (job,) = [run for run in everything if run not in parents]
-    assert len(parents) == 2 and all(run.info.status == "KILLED" for run in parents), [run.info.status for run in parents]
-    assert job.info.status == "FAILED"
+    jobs = {run.info.run_name.split("-")[0]: run for run in everything if run not in parents}
+    assert len(parents) == 3 and all(run.info.status == "KILLED" for run in parents), [run.info.status for run in parents]
+    assert sorted(jobs) == ["afa", "prednet"] and {name: run.info.status for name, run in jobs.items()} == {"afa": "FAILED", "prednet": "FAILED"}
 
 
 def test_database_is_locked_is_retried_once_at_the_outermost_call(monkeypatch):

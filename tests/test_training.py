@@ -19,7 +19,7 @@ from bench.run.task import PredictionTask
 
 BLANK = 1 / 96
 BLIND_FLOOR = 0.5 / 96  # the best a model that ignores the action can do on random right/down moves
-STEPS = 60  # Adam steps of batch 32 at the default lr per epoch; every model is below 0.75/96 after one
+STEPS = 60  # Adam steps of batch 16 at the default lr per epoch; every model is below 0.8/96 after one
 
 
 TRAINED: dict[tuple, dict] = {}  # (overrides, bf16, epochs) -> test metrics: the bf16 test reuses fp32's run
@@ -32,12 +32,14 @@ def short_training(make_cfg, overrides: list[str], bf16: bool = False, epochs: i
     key = (tuple(overrides), bf16, epochs)
     if key in TRAINED:
         return TRAINED[key]
-    cfg = make_cfg([*overrides, "data.num_sequences.train=1920", "data.num_sequences.val=32", "data.num_sequences.test=128"])
+    # batch 16, not the default 32: the same margins below each bar after the same steps, at two
+    # thirds of the CPU (a step here is mostly fixed cost, not arithmetic)
+    cfg = make_cfg([*overrides, "data.batch_size=16", "data.num_sequences.train=960", "data.num_sequences.val=32", "data.num_sequences.test=128"])
     torch.manual_seed(0)
     datamodule, model = prepare(cfg)
     task = PredictionTask(model, instantiate(cfg.optim), None)
     optimizer = task.configure_optimizers()
-    for batch in (batch for _ in range(epochs) for batch in datamodule.train_dataloader()):  # 60 batches an epoch
+    for batch in (batch for _ in range(epochs) for batch in datamodule.train_dataloader()):  # STEPS batches an epoch
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             loss, _ = task.objective(batch)
         optimizer.zero_grad()
@@ -70,8 +72,8 @@ def test_bf16_mixed_learns_as_fp32_does(make_cfg, model):
 
 def test_afa_uses_the_action(make_cfg):
     """Below the blank frame is not enough: prednet gets there, and so would an AFA whose action
-    path learned nothing. After 2 x STEPS steps AFA is below the action-blind floor (0.0018 here
-    against 0.0052) and its prediction changes with the action (cf/sensitivity 0.015; exactly 0
+    path learned nothing. After 2 x STEPS steps AFA is below the action-blind floor (0.0019 here
+    against 0.0052) and its prediction changes with the action (cf/sensitivity 0.016; exactly 0
     for an action-blind model)."""
     metrics = short_training(make_cfg, ["model=afa"], epochs=2)
     assert metrics["test/mse"] < BLIND_FLOOR, f"afa: test/mse {metrics['test/mse']:.5f} after {2 * STEPS} steps, action-blind floor {BLIND_FLOOR:.5f}"

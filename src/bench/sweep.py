@@ -29,6 +29,7 @@ import threading
 import time
 from pathlib import Path
 
+from filelock import FileLock, Timeout
 from hydra._internal.config_loader_impl import ConfigLoaderImpl
 from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
 from hydra.core.global_hydra import GlobalHydra
@@ -152,6 +153,31 @@ def terminate_as_interrupt() -> None:
         signal.signal(signal.SIGTERM, interrupt)
 
 
+def fail_orphans(client: RetryingClient, experiment_id: str, sweep_id: str, wait_s: float = 10.0) -> list[str]:
+    """Mark FAILED the runs of sweep `sweep_id` left RUNNING whose configuration lock no process
+    holds (bench.run.app.config_lock: the kernel frees it when its holder dies), waiting up to
+    `wait_s` for a worker that is still dying; returns their ids. A run whose lock is held stays
+    as it is: a live process is training it."""
+    jobs = selection.sweep_runs(client, [experiment_id], sweep_id)
+    failed = []
+    running = jobs[(jobs.status == "RUNNING") & (selection.column(jobs, "tags.sweep_parent") != "true")]
+    for run in running.to_dict("records"):
+        if not isinstance(run.get("params.checkpoint_dir"), str) or not isinstance(run.get("tags.config_hash"), str):
+            continue  # not yet a training run's (its params come first)
+        folder = Path(run["params.checkpoint_dir"])
+        lock = FileLock(folder / f"{run['tags.config_hash']}.lock", fallback_to_soft=False, preserve_lock_file=True)  # config_lock's file
+        try:
+            lock.acquire(timeout=wait_s)
+        except Timeout:
+            continue
+        try:
+            client.set_terminated(run["run_id"], "FAILED")
+            failed.append(run["run_id"])
+        finally:
+            lock.release()
+    return failed
+
+
 class SweepCallback(Callback):
     """One MLflow parent run per multirun, its report when the last job ends, and a non-zero exit
     listing the jobs that failed."""
@@ -185,6 +211,8 @@ class SweepCallback(Callback):
             self.experiment_id = ensure_experiment(uri, config.tracking.experiment)  # creates the database, once, here
             self.parent_id = RetryingClient(uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
         os.environ[SWEEP_ID], os.environ[PARENT_RUN_ID] = self.sweep_id, self.parent_id
+        # joblib's workers run on this machine and die with the sweep; a SLURM or Ray job may outlive it, still training
+        self.local_workers = "joblib" in str(config.hydra.launcher.get("_target_", ""))
         atexit.register(self.abandon, uri)  # an interrupted sweep never reaches on_multirun_end, which unregisters it
         terminate_as_interrupt()
         print(f"  parent run: {where_to_view(uri, self.experiment_id, self.parent_id)}", flush=True)
@@ -193,8 +221,13 @@ class SweepCallback(Callback):
 
     def abandon(self, uri: str) -> None:
         """At exit without on_multirun_end (^C, SIGTERM, an exception out of the launcher): the
-        parent run is KILLED, not left RUNNING; running the sweep again finishes its jobs."""
-        RetryingClient(uri).set_terminated(self.parent_id, "KILLED")
+        parent run is KILLED, not left RUNNING; running the sweep again finishes its jobs. joblib's
+        workers die with the sweep by SIGKILL (loky's), so the runs they were training are FAILED
+        here, as a job's run in this process is by its own handler."""
+        client = RetryingClient(uri)
+        client.set_terminated(self.parent_id, "KILLED")
+        if self.local_workers:
+            fail_orphans(client, self.experiment_id, self.sweep_id)
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         atexit.unregister(self.abandon)
