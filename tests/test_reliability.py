@@ -179,6 +179,7 @@ def test_sigterm_ends_a_sweep_as_an_interrupt_and_its_parent_run_killed(workdir)
     jobs = {run.info.run_name.split("-")[0]: run for run in everything if run not in parents}
     assert len(parents) == 3 and all(run.info.status == "KILLED" for run in parents), [run.info.status for run in parents]
     assert sorted(jobs) == ["afa", "prednet"] and {name: run.info.status for name, run in jobs.items()} == {"afa": "FAILED", "prednet": "FAILED"}
+    assert f"marked FAILED what its stopped workers were training: run {jobs['afa'].info.run_id}\n" in logs[2].read_text()
 
 
 def test_database_is_locked_is_retried_once_at_the_outermost_call(monkeypatch):

@@ -226,8 +226,8 @@ class SweepCallback(Callback):
         here, as a job's run in this process is by its own handler."""
         client = RetryingClient(uri)
         client.set_terminated(self.parent_id, "KILLED")
-        if self.local_workers:
-            fail_orphans(client, self.experiment_id, self.sweep_id)
+        if self.local_workers and (failed := fail_orphans(client, self.experiment_id, self.sweep_id)):
+            print(f"sweep {self.sweep_id}: marked FAILED what its stopped workers were training: run {', '.join(failed)}", file=sys.stderr, flush=True)
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         atexit.unregister(self.abandon)
