@@ -11,7 +11,7 @@ extrap_from_epoch: 0   # epochs of one-step training before the closed-loop epoc
 # with how it ended (stopping_reason plateau, budget or max_time; converged true for a plateau).
 # null turns it off. 30 validations without a 0.2% improvement: under 10, PredRNN-V2 given the
 # action stopped on a shelf (it had not yet learned the wrap-around), and trained on, its test/mse
-# fell 28-fold (0.00112 to 4.0e-05 by epoch 200, still falling). The longest stretch without an
+# fell 30-fold (0.00112 to 3.76e-05, on a plateau at epoch 276). The longest stretch without an
 # improvement that a run later broke was 15 validations (that run), and 8-9 (of the 10 allowed) in
 # afa, concat, prednet and predrnn (docs/results.md, "A plateau that holds").
 patience: 30
