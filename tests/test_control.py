@@ -137,6 +137,10 @@ def test_a_logged_model_plans_as_a_run_of_its_own(workdir, monkeypatch):
     (controlled,) = client.search_runs([run.info.experiment_id], f"tags.controls_run = '{run.info.run_id}'")
     assert controlled.info.status == "FINISHED" and controlled.data.tags["distance_unit"] == "cells"
     assert "bench runs on this machine" in controlled.data.tags["torch_threads_why"]
+    fixed = run_cli([run.info.run_id, "plan.episodes=1", "plan.samples=16", "plan.elites=4", "threads=1"], workdir, module="bench.control")
+    assert fixed.returncode == 0, fixed.stderr[-3000:]
+    (pinned,) = client.search_runs([run.info.experiment_id], f"tags.controls_run = '{run.info.run_id}' and params.`plan.episodes` = '1'")
+    assert pinned.data.tags["torch_threads_why"] == "threads=1"  # as bench.evaluate RUN_ID threads=N
     metrics = controlled.data.metrics
     for key in ("control/success", "control/final_distance", "control/plan_s", "control/random_success", "control/oracle_success", "control/oracle_final_distance"):
         assert key in metrics, key

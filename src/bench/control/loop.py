@@ -60,7 +60,7 @@ def plan_config(overrides: list[str]):
     for override in overrides:
         key, equals, _ = override.partition("=")
         if not equals or not key.startswith("plan.") or key.removeprefix("plan.") not in plan:
-            raise ConfigError(f"{override!r}: use plan.KEY=VALUE with a key of conf/plan/cem.yaml ({', '.join(plan)})")
+            raise ConfigError(f"{override!r}: use plan.KEY=VALUE with a key of conf/plan/cem.yaml ({', '.join(plan)}), or threads=N")
     plan = OmegaConf.merge({"plan": plan}, OmegaConf.from_dotlist(overrides)).plan
     for key in ("episodes", "context", "horizon", "samples", "iterations", "elites"):
         if not isinstance(plan[key], int) or plan[key] < 1:
@@ -171,8 +171,9 @@ def references(cfg_data, plan, episodes: Callable[[], Iterable[ControlEpisode]],
 
 
 def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
-    plan = plan_config(overrides)
-    client, source, model_uri, cfg, model = load_logged(run_id, uri, [])
+    threads = [override for override in overrides if override.partition("=")[0] == "threads"]  # as bench.evaluate takes it
+    plan = plan_config([override for override in overrides if override not in threads])
+    client, source, model_uri, cfg, model = load_logged(run_id, uri, threads)
     with SharedCores(cfg.threads) as cores:  # a slot of the machine's cores, as a training run holds one (bench.run.cores)
         datamodule = build("data", cfg.data)
         world = source.data.tags.get("data", "this world")
