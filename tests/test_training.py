@@ -19,7 +19,10 @@ from bench.run.task import PredictionTask
 
 BLANK = 1 / 96
 BLIND_FLOOR = 0.5 / 96  # the best a model that ignores the action can do on random right/down moves
-STEPS = 60  # Adam steps of batch 16 at the default lr per epoch; every model is below 0.8/96 after one
+STEPS = 60  # Adam steps at the default lr per epoch; every model is below 0.8/96 after one
+# 16, not the default 32: the same margins below each bar after the same steps, at two thirds of
+# the CPU (a step here is mostly fixed cost, not arithmetic)
+BATCH = 16
 
 
 TRAINED: dict[tuple, dict] = {}  # (overrides, bf16, epochs) -> test metrics: the bf16 test reuses fp32's run
@@ -32,9 +35,7 @@ def short_training(make_cfg, overrides: list[str], bf16: bool = False, epochs: i
     key = (tuple(overrides), bf16, epochs)
     if key in TRAINED:
         return TRAINED[key]
-    # batch 16, not the default 32: the same margins below each bar after the same steps, at two
-    # thirds of the CPU (a step here is mostly fixed cost, not arithmetic)
-    cfg = make_cfg([*overrides, "data.batch_size=16", "data.num_sequences.train=960", "data.num_sequences.val=32", "data.num_sequences.test=128"])
+    cfg = make_cfg([*overrides, f"data.batch_size={BATCH}", f"data.num_sequences.train={STEPS * BATCH}", "data.num_sequences.val=32", "data.num_sequences.test=128"])
     torch.manual_seed(0)
     datamodule, model = prepare(cfg)
     task = PredictionTask(model, instantiate(cfg.optim), None)
