@@ -73,8 +73,9 @@ def test_reuse_and_data_workers_stay_out_of_the_hash(make_cfg):
     assert hashed(make_cfg, ["reuse=any_code"]) == hashed(make_cfg, [])
     # a preset's report settings (report.contrasts) say how to report, not what is trained: its job
     # is the same configuration as the same job on the command line (with the preset's budget), and
-    # a sweep of either reuses it
-    assert hashed(make_cfg, ["experiment=gu_ablation", "model.num_gu=2", "seed=0"]) == hashed(make_cfg, ["model=afa", "model.num_gu=2", "seed=0", "trainer.max_epochs=200"])
+    # a sweep of either reuses it; gu_ablation's paper default (2 units) is model_comparison's afa
+    assert hashed(make_cfg, ["experiment=gu_ablation", "model.num_gu=2", "seed=0"]) == hashed(make_cfg, ["model=afa", "model.num_gu=2", "seed=0", "trainer.max_epochs=400"])
+    assert hashed(make_cfg, ["experiment=gu_ablation", "model.num_gu=2", "seed=0"]) == hashed(make_cfg, ["experiment=model_comparison", "model=afa", "seed=0"])
     for world in ("linetracer", "push"):
         assert hashed(make_cfg, [f"data={world}", "data.workers=1"]) == hashed(make_cfg, [f"data={world}", "data.workers=2"])
         assert hashed(make_cfg, [f"data={world}", "data.stride=4"]) != hashed(make_cfg, [f"data={world}"])  # its other keys still count

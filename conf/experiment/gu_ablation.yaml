@@ -15,7 +15,7 @@ report:
     - "* / copy-last"
 
 trainer:
-  max_epochs: 200   # a ceiling: early stopping ends each run on its plateau (afa, minimal world, seed 0: epoch 53)
+  max_epochs: 400   # a ceiling, model_comparison's: early stopping ends each run on its plateau (afa, minimal world, seed 0: epoch 125)
 
 hydra:
   mode: MULTIRUN
