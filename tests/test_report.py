@@ -434,6 +434,20 @@ def test_each_contrast_is_set_beside_the_same_contrast_of_another_report(store, 
     markdown = (folder / "report.md").read_text()
     assert "## Against looser" in markdown and f"{len(table) - 1} of {len(table)} contrasts keep the verdict they have in `looser`" in markdown
     assert "no difference shown here, **num_gu=10 higher** there" in markdown and f"--against {tmp_path / 'looser'}" in markdown
+    # a report of one paired seed has ratios and no intervals: a ratio is neither inside nor
+    # outside one, and those that moved (as the tables print them) are named
+    single = table.assign(n=1, low=float("nan"), high=float("nan"), holm=float("nan"))
+    single.loc[outside, "ratio"] *= 1.5
+    (tmp_path / "single").mkdir()
+    single.to_csv(tmp_path / "single" / "contrasts.csv", index=False)
+    assert report.main(["--from", str(first), "--against", str(tmp_path / "single"), "--out", str(tmp_path / "beside-one")]) == 0
+    folder = tmp_path / "beside-one" / "s1"
+    assert pd.read_csv(folder / "against.csv").inside_other_ci.isna().all()
+    markdown = (folder / "report.md").read_text()
+    assert f"{len(table)} have no CI there (one paired seed), and of those {len(table) - 1} have the same ratio to 3 digits." in markdown and "lie inside" not in markdown
+    ratio = table.loc[outside, "ratio"].iloc[0]
+    assert f"`num_gu=1` / `num_gu=2`, test/mse: ratio {ratio:.3g} here against {1.5 * ratio:.3g} (no CI: 1 paired seed) there;" in markdown
+    assert "nan" not in markdown.split("## Against single")[1]
     assert report.main(["--from", str(first), "--against", str(tmp_path), "--out", str(tmp_path / "refused")]) == 2
     assert capsys.readouterr().err.startswith(f"error: --against {tmp_path}: no contrasts.csv there")
 

@@ -292,32 +292,48 @@ def against(table: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
     """Each contrast of `table` beside the same contrast (A, B, metric) of `other`, the contrasts.csv
     of another report on the same question (the same study under another stopping rule: bench.extend):
     both ratios, the other's 95% CI, both verdicts, whether the verdict held and whether this ratio
-    lies inside the other's interval."""
+    lies inside the other's interval (empty where the other has none: one paired seed there)."""
     both = table.merge(other, on=["A", "B", "metric"], suffixes=("", "_other"))
     theirs = both[["A", "B"]].assign(**{name: both[f"{name}_other"] for name in ("n", "ratio", "holm")})
     verdicts, before = [verdict(row) for row in both.itertuples()], [verdict(row) for row in theirs.itertuples()]
-    inside = [low <= ratio <= high if not math.isnan(low) else ratio == old for ratio, low, high, old in zip(both.ratio, both.low_other, both.high_other, both.ratio_other)]
+    inside = [None if math.isnan(low) else bool(low <= ratio <= high) for ratio, low, high in zip(both.ratio, both.low_other, both.high_other)]
     return pd.DataFrame({
-        "A": both.A, "B": both.B, "metric": both.metric, "ratio": both.ratio, "ratio_other": both.ratio_other, "low_other": both.low_other,
-        "high_other": both.high_other, "verdict": verdicts, "verdict_other": before, "verdict_held": [a == b for a, b in zip(verdicts, before)],
-        "inside_other_ci": inside,
+        "A": both.A, "B": both.B, "metric": both.metric, "ratio": both.ratio, "n_other": both.n_other, "ratio_other": both.ratio_other,
+        "low_other": both.low_other, "high_other": both.high_other, "verdict": verdicts, "verdict_other": before,
+        "verdict_held": [a == b for a, b in zip(verdicts, before)], "inside_other_ci": pd.Series(inside, dtype="boolean"),
     })  # fmt: skip
+
+
+def other_interval(row) -> str:
+    """The other report's ratio with its 95% CI, or why it has none."""
+    if math.isnan(row.low_other):
+        return f"{number(row.ratio_other)} (no CI: {row.n_other} paired seed{'s' if row.n_other != 1 else ''})"
+    return f"{number(row.ratio_other)} ({number(row.low_other)}–{number(row.high_other)})"
 
 
 def against_table(compared: pd.DataFrame, name: str) -> pd.DataFrame:
     return pd.DataFrame({
         "contrast": compared.A + " / " + compared.B, "metric": compared.metric, "ratio": compared.ratio.map(number),
-        f"ratio in {name} (95% CI)": [f"{number(r)} ({number(lo)}–{number(hi)})" for r, lo, hi in zip(compared.ratio_other, compared.low_other, compared.high_other)],
-        "verdict": compared.verdict, f"verdict in {name}": compared.verdict_other,
-        "held": compared.verdict_held.map({True: "yes", False: "**no**"}), "inside its CI": compared.inside_other_ci.map({True: "yes", False: "**no**"}),
+        f"ratio in {name} (95% CI)": [other_interval(row) for row in compared.itertuples()],
+        "verdict": compared.verdict, f"verdict in {name}": compared.verdict_other, "held": compared.verdict_held.map({True: "yes", False: "**no**"}),
+        "inside its CI": compared.inside_other_ci.map({True: "yes", False: "**no**"}).fillna("—"),
     })  # fmt: skip
 
 
 def against_lines(compared: pd.DataFrame, name: str) -> list[str]:
     """What the comparison with another report says: how many verdicts held and ratios stayed inside
-    its intervals, and each contrast that did not."""
-    held, inside = int(compared.verdict_held.sum()), int(compared.inside_other_ci.sum())
-    lines = [f"{held} of {len(compared)} contrasts keep the verdict they have in `{name}`; {inside} of {len(compared)} ratios lie inside its 95% CI."]
-    for row in compared[~compared.verdict_held | ~compared.inside_other_ci].itertuples():
-        lines.append(f"`{row.A}` / `{row.B}`, {row.metric}: ratio {row.ratio:.3g} here against {row.ratio_other:.3g} ({row.low_other:.3g}–{row.high_other:.3g}) there; {row.verdict} here, {row.verdict_other} there.")
+    its intervals, and each contrast that did not. Where it has no interval (one paired seed) a ratio
+    is neither inside nor outside: those are counted apart, and named where the two ratios differ as
+    the tables print them (3 digits)."""
+    held, with_ci = int(compared.verdict_held.sum()), compared.inside_other_ci.notna()
+    text = f"{held} of {len(compared)} contrasts keep the verdict they have in `{name}`"
+    if with_ci.any():
+        text += f"; {int(compared.inside_other_ci[with_ci].sum())} of {int(with_ci.sum())} ratios lie inside its 95% CI"
+    if not with_ci.all():
+        same = sum(number(a) == number(b) for a, b in zip(compared.ratio[~with_ci], compared.ratio_other[~with_ci]))
+        text += f"; {int((~with_ci).sum())} have no CI there (one paired seed), and of those {same} have the same ratio to 3 digits"
+    lines = [text + "."]
+    moved = ~with_ci & pd.Series([number(a) != number(b) for a, b in zip(compared.ratio, compared.ratio_other)], index=compared.index)
+    for row in compared[~compared.verdict_held | ~compared.inside_other_ci.fillna(True) | moved].itertuples():
+        lines.append(f"`{row.A}` / `{row.B}`, {row.metric}: ratio {number(row.ratio)} here against {other_interval(row)} there; {row.verdict} here, {row.verdict_other} there.")
     return lines
