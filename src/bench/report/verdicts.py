@@ -170,10 +170,13 @@ def seeds_text(row) -> str:
     return f" ({'seeds' if ',' in left_out else 'seed'} {left_out} unpaired)" if left_out else ""
 
 
+FLOORED = ("a_floored", "b_floored")  # contrasts.csv's counts of seeds whose error was taken at float32's resolution
+
+
 def floored(row) -> tuple[int, int]:
     """A's and B's seeds whose error was below float32's resolution and taken at it (0 where a row,
     read back from the contrasts.csv of an older report, lacks the counts)."""
-    counts = (getattr(row, "a_floored", 0), getattr(row, "b_floored", 0))
+    counts = tuple(getattr(row, name, 0) for name in FLOORED)
     return tuple(int(count) if pd.notna(count) else 0 for count in counts)
 
 
@@ -294,11 +297,12 @@ def against(table: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
     both ratios, the other's 95% CI, both verdicts, whether the verdict held and whether this ratio
     lies inside the other's interval (empty where the other has none: one paired seed there)."""
     both = table.merge(other, on=["A", "B", "metric"], suffixes=("", "_other"))
-    theirs = both[["A", "B"]].assign(**{name: both[f"{name}_other"] for name in ("n", "ratio", "holm")})
+    theirs = both[["A", "B"]].assign(**{name: both[f"{name}_other"] for name in ("n", "ratio", "holm") + FLOORED if f"{name}_other" in both})
     verdicts, before = [verdict(row) for row in both.itertuples()], [verdict(row) for row in theirs.itertuples()]
     inside = [None if math.isnan(low) else bool(low <= ratio <= high) for ratio, low, high in zip(both.ratio, both.low_other, both.high_other)]
     return pd.DataFrame({
-        "A": both.A, "B": both.B, "metric": both.metric, "ratio": both.ratio, "n_other": both.n_other, "ratio_other": both.ratio_other,
+        "A": both.A, "B": both.B, "metric": both.metric, "bound": [bound(row) for row in both.itertuples()], "ratio": both.ratio,
+        "n_other": both.n_other, "bound_other": [bound(row) for row in theirs.itertuples()], "ratio_other": both.ratio_other,
         "low_other": both.low_other, "high_other": both.high_other, "verdict": verdicts, "verdict_other": before,
         "verdict_held": [a == b for a, b in zip(verdicts, before)], "inside_other_ci": pd.Series(inside, dtype="boolean"),
     })  # fmt: skip
@@ -307,13 +311,13 @@ def against(table: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
 def other_interval(row) -> str:
     """The other report's ratio with its 95% CI, or why it has none."""
     if math.isnan(row.low_other):
-        return f"{number(row.ratio_other)} (no CI: {row.n_other} paired seed{'s' if row.n_other != 1 else ''})"
-    return f"{number(row.ratio_other)} ({number(row.low_other)}–{number(row.high_other)})"
+        return f"{row.bound_other}{number(row.ratio_other)} (no CI: {row.n_other} paired seed{'s' if row.n_other != 1 else ''})"
+    return f"{row.bound_other}{number(row.ratio_other)} ({number(row.low_other)}–{number(row.high_other)})"
 
 
 def against_table(compared: pd.DataFrame, name: str) -> pd.DataFrame:
     return pd.DataFrame({
-        "contrast": compared.A + " / " + compared.B, "metric": compared.metric, "ratio": compared.ratio.map(number),
+        "contrast": compared.A + " / " + compared.B, "metric": compared.metric, "ratio": compared.bound + compared.ratio.map(number),
         f"ratio in {name} (95% CI)": [other_interval(row) for row in compared.itertuples()],
         "verdict": compared.verdict, f"verdict in {name}": compared.verdict_other, "held": compared.verdict_held.map({True: "yes", False: "**no**"}),
         "inside its CI": compared.inside_other_ci.map({True: "yes", False: "**no**"}).fillna("—"),
@@ -335,5 +339,5 @@ def against_lines(compared: pd.DataFrame, name: str) -> list[str]:
     lines = [text + "."]
     moved = ~with_ci & pd.Series([number(a) != number(b) for a, b in zip(compared.ratio, compared.ratio_other)], index=compared.index)
     for row in compared[~compared.verdict_held | ~compared.inside_other_ci.fillna(True) | moved].itertuples():
-        lines.append(f"`{row.A}` / `{row.B}`, {row.metric}: ratio {number(row.ratio)} here against {other_interval(row)} there; {row.verdict} here, {row.verdict_other} there.")
+        lines.append(f"`{row.A}` / `{row.B}`, {row.metric}: ratio {row.bound}{number(row.ratio)} here against {other_interval(row)} there; {row.verdict} here, {row.verdict_other} there.")
     return lines
