@@ -483,3 +483,15 @@ def test_parts_of_one_study_merge_and_parts_of_other_code_do_not(tmp_path, capsy
     assert error.startswith("error: --from: the parts ran different code (") and " on minimal, code_version " in error and "c2" in error and "\n" not in error
     assert report.main(["--from", str(tmp_path), "--out", str(tmp_path / "refused")]) == 2
     assert capsys.readouterr().err.startswith(f"error: --from {tmp_path}: no runs.csv, curves.csv, selection.json there")
+
+
+def test_an_exact_prediction_keeps_the_error_plots_on_a_log_axis():
+    """An error of 0 (simvp_action on the minimal world) is read at float32's resolution, as the
+    tables read it, so the errors of 1e-4 to 2e-2 beside it stay on a log axis rather than one
+    linear 0 (it was linear: every action-fed model drawn on the x axis); a share stays linear."""
+    from bench.report.plots import yscale
+
+    assert yscale(pd.Series([0.0, 1e-4, 5e-3, 0.02]), "test/mse") == "log"
+    assert yscale(pd.Series([0.0, 1e-4, 5e-3, 0.02]), "rollout/mse_h") == "log"
+    assert yscale(pd.Series([0.004, 0.005]), "test/mse") == "linear"  # within a factor of 10
+    assert yscale(pd.Series([0.0, 0.02, 0.4]), "control/success") == "linear"

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench.report.scales import over_seeds
-from bench.report.stats import interval
+from bench.report.scales import NOT_ERRORS, over_seeds
+from bench.report.stats import interval, resolved
 
 CURVES = {"test/mse_t": "t (frame)", "rollout/mse_h": "h (step after the context; h = 1 from true frames)"}
 BASELINE_CURVE = "baseline/copylast_mse_t"
@@ -26,9 +26,13 @@ def pyplot():
     return plt
 
 
-def yscale(values: pd.Series) -> str:
-    """A log axis where the values span more than a factor of 10 (convlstm next to copy-last), else linear."""
+def yscale(values: pd.Series, metric: str) -> str:
+    """A log axis where the values span more than a factor of 10 (convlstm next to copy-last), else
+    linear. An error is read as the tables read it, a 0 taken at float32's resolution: a model that
+    predicts a world exactly is drawn at that floor, not flattening every other model onto a linear 0."""
     values = values.dropna()
+    if metric not in NOT_ERRORS and len(values) and values.min() >= 0:
+        values = resolved(values)
     return "log" if len(values) and values.min() > 0 and values.max() > 10 * values.min() else "linear"
 
 
@@ -60,7 +64,7 @@ def plot_curves(histories: pd.DataFrame, finished: pd.DataFrame, order: list[str
         if key == "test/mse_t":
             baseline = histories[histories.key == BASELINE_CURVE].groupby("step")["value"].mean()
             axis.plot(baseline.index, baseline.values, "k--", label="copy-last")
-        axis.set(xlabel=xlabel, ylabel="MSE", title=key, yscale=yscale(histories.value[histories.key.isin([key, BASELINE_CURVE])]))
+        axis.set(xlabel=xlabel, ylabel="MSE", title=key, yscale=yscale(histories.value[histories.key.isin([key, BASELINE_CURVE])], key))
         axis.legend(fontsize=7)
     save(figure, path)
 
@@ -74,7 +78,7 @@ def plot_headline(finished: pd.DataFrame, order: list[str], keys: list[str], hea
         values = finished.loc[finished.configuration == label, f"metrics.{headline}"].dropna()
         centre = over_seeds(headline, values)
         error = None if math.isnan(centre.low) else [[centre.centre - centre.low], [centre.high - centre.centre]]
-        axis.scatter([x] * len(values), values, color="0.6", s=14, zorder=2)
+        axis.scatter([x] * len(values), resolved(values) if centre.geometric else values, color="0.6", s=14, zorder=2)
         axis.errorbar(x, centre.centre, yerr=error, fmt="o", color="C0", capsize=5, zorder=3)
     worlds = reference.groupby(level=0) if len(reference) else []  # indexed by (data, seed): one line per world
     for (world, values), style in zip(worlds, ("--", ":", "-.")):
@@ -83,7 +87,7 @@ def plot_headline(finished: pd.DataFrame, order: list[str], keys: list[str], hea
     wide = max(map(len, ticks), default=0) >= 10
     axis.set_xticks(range(len(order)), ticks, rotation=30 if wide else 0, ha="right" if wide else "center")
     shown = pd.concat([finished[f"metrics.{headline}"], reference])
-    axis.set(xlabel=", ".join(keys) or "configuration", ylabel=headline, title=f"{headline} (geometric mean, 95% CI)", yscale=yscale(shown))
+    axis.set(xlabel=", ".join(keys) or "configuration", ylabel=headline, title=f"{headline} (geometric mean, 95% CI)", yscale=yscale(shown, headline))
     axis.legend(fontsize=8)
     save(figure, path)
 
