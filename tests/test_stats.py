@@ -243,3 +243,7 @@ def test_an_error_below_resolution_is_printed_as_a_bound():
     # 0.0001826 (1.28e-10–261) before the cut
     mse = over_seeds("test/mse", [0.000557, 5.99e-05])
     assert cell("test/mse", mse) == f"{mse.centre:.4g} ({mse.low:.3g}–1)" and mse.centre == pytest.approx(math.sqrt(0.000557 * 5.99e-05))
+    # a training time in whole seconds: it read 1.679e+04 for one run and 2052 ± 3e+02 for five
+    assert cell("train_time_s", over_seeds("train_time_s", [16787.2])) == "16,787"
+    assert cell("train_time_s", over_seeds("train_time_s", [1000.0, 1100.0, 1300.0])) == "1,133 ± 379"  # t(2) = 4.303, sd 152.8 / sqrt(3)
+    assert cell("train_time_s", over_seeds("train_time_s", [1000.0, 2000.0, 3000.0])) == "2,000 (0–4,484)"  # cut at 0 s: a range

@@ -27,6 +27,12 @@ def cell(metric: str, centre: Interval) -> str:
         return "—"
     if metric == "params":
         return f"{centre.centre:,.0f}"
+    if metric == "train_time_s":  # whole seconds: 16,787, 460 ± 320, 90 (0–610) (not 1.679e+04, 460.2 ± 3.2e+02)
+        seconds = [f"{value:,.0f}" for value in (centre.centre, centre.low, centre.high, (centre.high - centre.low) / 2)]
+        if math.isnan(centre.low):
+            return seconds[0]
+        cut = not math.isclose(centre.centre - centre.low, centre.high - centre.centre)  # at 0 s: a range, as below
+        return f"{seconds[0]} ({seconds[1]}–{seconds[2]})" if cut else f"{seconds[0]} ± {seconds[3]}"
     mark = "≤" if centre.floored else ""
     if centre.floored == centre.n:  # every seed below the resolution: one value, no interval
         return f"≤{ERROR_RESOLUTION:.2g}"
