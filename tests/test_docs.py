@@ -60,7 +60,7 @@ def test_the_readme_is_a_front_door():
 
 
 REPORTS = ROOT / "reports"
-NUMBER = r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?"
+NUMBER = r"-?\d{1,3}(?:,\d{3})+(?:\.\d+)?|-?\d+(?:\.\d+)?(?:e[-+]?\d+)?"  # 2,052 as well as 1.4e-14
 
 
 def test_reports_readme_lists_every_report_folder():
@@ -79,8 +79,9 @@ def test_no_committed_report_holds_an_interval_below_zero(report):
     """An error's interval is geometric, so never below zero; a mean ± half-width or a range that
     reaches below zero (the old format printed 51) is a figure a reader cannot use."""
     text = report.read_text()
-    below = [m.group(0) for m in re.finditer(rf"({NUMBER}) ± ({NUMBER})", text) if float(m.group(1)) - float(m.group(2)) < 0]
-    below += [m.group(0) for m in re.finditer(rf"\(({NUMBER})–({NUMBER})\)", text) if float(m.group(1)) < 0]
+    value = lambda text: float(text.replace(",", ""))  # noqa: E731
+    below = [m.group(0) for m in re.finditer(rf"({NUMBER}) ± ({NUMBER})", text) if value(m.group(1)) - value(m.group(2)) < 0]
+    below += [m.group(0) for m in re.finditer(rf"\(({NUMBER})–({NUMBER})\)", text) if value(m.group(1)) < 0]
     assert not below, f"intervals below zero: {below[:5]}"
 
 
