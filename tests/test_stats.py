@@ -42,7 +42,7 @@ def test_a_model_that_predicts_exactly_is_scored_like_any_other_and_monotone():
     0, 0, 0, 0, 4e-13 on one paired seed ("cannot tell") while 0 on all five read "lower on every
     seed": an error lower on more seeds judged less. Taken at float32's resolution, every mix is
     scored on all its seeds, the ratio only falls as A's errors do, and says where it is a bound."""
-    from bench.report import verdicts
+    from bench.report import tables, verdicts
 
     errors = pd.Series([1e-4, 2e-4, 1.5e-4, 1e-4, 3e-4], index=range(5))
     steps = [[0.0] * 5, [0.0] * 4 + [4e-13], [0.0, 4e-13, 0.0, 4e-13, 0.0], [4e-13] * 5, [4e-13] * 4 + [5e-5]]
@@ -54,7 +54,7 @@ def test_a_model_that_predicts_exactly_is_scored_like_any_other_and_monotone():
     assert [result.a_floored for result in results] == [5, 4, 3, 0, 0]
     rows = [pd.Series({"A": "simvp_action", "B": "afa", "metric": "test/mse", **vars(result), "holm": result.p, "unpaired": ""}) for result in results]
     assert all(verdicts.verdict(row) == "**simvp_action lower**" for row in rows)
-    table = verdicts.contrast_table(pd.DataFrame(rows))
+    table = tables.contrast_table(pd.DataFrame(rows))
     assert table.ratio.str.startswith("≤").tolist() == [True, True, True, False, False]
     assert "float32's resolution" in verdicts.contrast_lines(pd.DataFrame(rows[:1]))[0]
     flipped = stats.paired(errors, pd.Series(steps[0], index=range(5)))

@@ -36,9 +36,9 @@ from bench.report.sections import (
     AGAINST_NOTE, CLOSED_LOOP_NOTE, CURVES_NOTE, DEVIATIONS_NOTE, HEADLINE_NOTE, LEARNING_NOTE, RESULTS_NOTE, SUCCESS_NOTE,
     code_state, contrasts_note, deviations, failures, fixed, following_seed, overview, portable, swept_values,
 )  # fmt: skip
-from bench.report.tables import MODE_CURVES, closed_loop_table, counted, per_run, per_seed_baseline, results
+from bench.report.tables import MODE_CURVES, against_table, closed_loop_table, contrast_table, counted, per_run, per_seed_baseline, results
 from bench.report.verdicts import (
-    HEADLINE, against, against_lines, against_table, blind_planners, contrast_lines, contrast_table, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines,
+    HEADLINE, against, against_lines, blind_planners, contrast_lines, contrasts, expand, not_converged, rank_line, stopping, success_contrasts, success_lines,
     unscored,
 )  # fmt: skip
 from bench.tracking.selection import EPISODE_FIELDS, EPISODES_ARTIFACT, Selection, column, labels, select_runs, settings_of, swept_keys

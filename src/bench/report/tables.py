@@ -1,6 +1,7 @@
 """The report's tables (bench.report): one row per configuration (summary.csv and the Results
 table, copy-last once per world), one row per run (results.csv), the closed loops step by step,
-and the text of a cell: a centre and its 95% interval on the metric's own scale."""
+the text of a cell (a centre and its 95% interval on the metric's own scale), and the contrasts
+as tables, each alone and beside another report's (--against)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pandas as pd
 from bench.report import plots as report_plots
 from bench.report.scales import CONTROL_METRICS, over_seeds
 from bench.report.stats import ERROR_RESOLUTION, Interval
-from bench.report.verdicts import BASELINE, HEADLINE
+from bench.report.verdicts import BASELINE, HEADLINE, bound, number, other_interval, seeds_text, verdict
 from bench.tracking.selection import column, natural
 
 TABLE_METRICS = ["test/mse", "test/psnr", "test/ssim", "rollout/mse_closed", "cf/mse", "cf/sensitivity", "params", "train_time_s"]
@@ -133,3 +134,21 @@ def closed_loop_table(histories: pd.DataFrame, finished: pd.DataFrame, order: li
                 row[f"h={h}"] = cell(key, over_seeds(key, values))
             rows.append(row)
     return pd.DataFrame(rows).fillna("—")
+
+
+def contrast_table(table: pd.DataFrame) -> pd.DataFrame:
+    return pd.DataFrame({
+        "contrast": table.A + " / " + table.B, "metric": table.metric, "n": table.n, "ratio": [bound(row) + number(row.ratio) for row in table.itertuples()],
+        "95% CI": [("—" if math.isnan(low) else f"{low:.3g}–{high:.3g}") for low, high in zip(table.low, table.high)],
+        "p (t, log ratio)": table.p.map(number), "p (exact sign-flip)": table.p_exact.map(number), "Holm p": table.holm.map(number),
+        "A lower": [f"{row.a_lower} of {row.n}{seeds_text(row)}" for row in table.itertuples()], "verdict": [verdict(row) for row in table.itertuples()],
+    })  # fmt: skip
+
+
+def against_table(compared: pd.DataFrame, name: str) -> pd.DataFrame:
+    return pd.DataFrame({
+        "contrast": compared.A + " / " + compared.B, "metric": compared.metric, "ratio": compared.bound + compared.ratio.map(number),
+        f"ratio in {name} (95% CI)": [other_interval(row) for row in compared.itertuples()],
+        "verdict": compared.verdict, f"verdict in {name}": compared.verdict_other, "held": compared.verdict_held.map({True: "yes", False: "**no**"}),
+        "inside its CI": compared.inside_other_ci.map({True: "yes", False: "**no**"}).fillna("—"),
+    })  # fmt: skip

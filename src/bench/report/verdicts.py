@@ -282,15 +282,6 @@ def number(value: float) -> str:
     return "—" if math.isnan(value) else "∞" if value == math.inf else f"{value:.3g}" if value >= 0.001 or value == 0 else f"{value:.1e}"
 
 
-def contrast_table(table: pd.DataFrame) -> pd.DataFrame:
-    return pd.DataFrame({
-        "contrast": table.A + " / " + table.B, "metric": table.metric, "n": table.n, "ratio": [bound(row) + number(row.ratio) for row in table.itertuples()],
-        "95% CI": [("—" if math.isnan(low) else f"{low:.3g}–{high:.3g}") for low, high in zip(table.low, table.high)],
-        "p (t, log ratio)": table.p.map(number), "p (exact sign-flip)": table.p_exact.map(number), "Holm p": table.holm.map(number),
-        "A lower": [f"{row.a_lower} of {row.n}{seeds_text(row)}" for row in table.itertuples()], "verdict": [verdict(row) for row in table.itertuples()],
-    })  # fmt: skip
-
-
 def against(table: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
     """Each contrast of `table` beside the same contrast (A, B, metric) of `other`, the contrasts.csv
     of another report on the same question (the same study under another stopping rule: bench.extend):
@@ -313,15 +304,6 @@ def other_interval(row) -> str:
     if math.isnan(row.low_other):
         return f"{row.bound_other}{number(row.ratio_other)} (no CI: {row.n_other} paired seed{'s' if row.n_other != 1 else ''})"
     return f"{row.bound_other}{number(row.ratio_other)} ({number(row.low_other)}–{number(row.high_other)})"
-
-
-def against_table(compared: pd.DataFrame, name: str) -> pd.DataFrame:
-    return pd.DataFrame({
-        "contrast": compared.A + " / " + compared.B, "metric": compared.metric, "ratio": compared.bound + compared.ratio.map(number),
-        f"ratio in {name} (95% CI)": [other_interval(row) for row in compared.itertuples()],
-        "verdict": compared.verdict, f"verdict in {name}": compared.verdict_other, "held": compared.verdict_held.map({True: "yes", False: "**no**"}),
-        "inside its CI": compared.inside_other_ci.map({True: "yes", False: "**no**"}).fillna("—"),
-    })  # fmt: skip
 
 
 def against_lines(compared: pd.DataFrame, name: str) -> list[str]:
