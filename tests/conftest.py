@@ -3,7 +3,9 @@ services several test files use (a throwaway PostgreSQL cluster and `mlflow serv
 
 from __future__ import annotations
 
+import atexit
 import collections
+import functools
 import glob
 import json
 import multiprocessing
@@ -12,6 +14,7 @@ import re
 import shutil
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -106,11 +109,51 @@ FORKSERVER = multiprocessing.get_context("forkserver")
 FORKSERVER.set_forkserver_preload(["conftest", "bench.run.app", "bench.evaluate"])
 
 
-def main_in_child(module: str, args: list[str], cwd: str, env: dict[str, str], stdout: str, stderr: str) -> None:
+# A run on a new SQLite store spends about 2.5 s of CPU on MLflow creating its tables (alembic's
+# migrations one by one), against 0.1 s on a copy of an empty one. run_cli's forked runs create
+# theirs from a copy: MLflow's table creation (db.utils._initialize_tables) is replaced in the child
+# by SQLite's backup of a store made once per worker, all its tables and no experiment, so MLflow
+# then adds the Default experiment for the run's own folder as it does on a new store (checked: the
+# same tables, indexes, alembic version and experiments, in another order). The tests of a new store
+# itself (a quiet first run, two sweeps creating one store at once) start interpreters of their own,
+# which create theirs as a user's first run does.
+@functools.cache
+def empty_store() -> str:
+    from mlflow.tracking import MlflowClient
+
+    folder = tempfile.mkdtemp(prefix="bench-empty-store-")
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    path = os.path.join(folder, "mlflow.db")
+    MlflowClient(f"sqlite:///{path}").search_experiments()  # MLflow's own creation, once
+    with sqlite3.connect(path) as store:
+        store.execute("DELETE FROM experiments")  # its Default experiment names this folder
+    return path
+
+
+def tables_from(template: str) -> None:
+    """In the forked child: MLflow creates a new SQLite store's tables by copying `template`'s."""
+    import mlflow.store.db.utils as db
+
+    create = db._initialize_tables
+
+    def initialize(engine) -> None:
+        if engine.dialect.name != "sqlite":
+            return create(engine)
+        connection = engine.raw_connection()
+        try:
+            with sqlite3.connect(template) as source:
+                source.backup(connection.driver_connection)
+        finally:
+            connection.close()
+
+    db._initialize_tables = initialize
+
+
+def main_in_child(module: str, args: list[str], cwd: str, env: dict[str, str], stdout: str, stderr: str, template: str) -> None:
     """In the forked child: what `python -m MODULE ARGS` in `cwd` with `env` does, output to files."""
-    import atexit
     import runpy
 
+    tables_from(template)
     os.chdir(cwd)
     os.environ.clear()
     os.environ.update(env)
@@ -135,7 +178,7 @@ def run_cli(args, cwd: Path, timeout: float = 300, env: dict | None = None, modu
         return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
     with tempfile.TemporaryDirectory(prefix="bench-cli-") as folder:
         stdout, stderr = os.path.join(folder, "stdout"), os.path.join(folder, "stderr")
-        child = FORKSERVER.Process(target=main_in_child, args=(module, list(args), str(cwd), env, stdout, stderr))
+        child = FORKSERVER.Process(target=main_in_child, args=(module, list(args), str(cwd), env, stdout, stderr, empty_store()))
         child.start()
         child.join(timeout)
         if child.exitcode is None:
