@@ -28,21 +28,17 @@ def cell(metric: str, centre: Interval) -> str:
         return "—"
     if metric == "params":
         return f"{centre.centre:,.0f}"
-    if metric == "train_time_s":  # whole seconds: 16,787, 460 ± 320, 90 (0–610) (not 1.679e+04, 460.2 ± 3.2e+02)
-        seconds = [f"{value:,.0f}" for value in (centre.centre, centre.low, centre.high, (centre.high - centre.low) / 2)]
-        if math.isnan(centre.low):
-            return seconds[0]
-        cut = not math.isclose(centre.centre - centre.low, centre.high - centre.centre)  # at 0 s: a range, as below
-        return f"{seconds[0]} ({seconds[1]}–{seconds[2]})" if cut else f"{seconds[0]} ± {seconds[3]}"
     mark = "≤" if centre.floored else ""
     if centre.floored == centre.n:  # every seed below the resolution: one value, no interval
         return f"≤{ERROR_RESOLUTION:.2g}"
+    # the centre, the ends of a range and a half-width; a time in whole seconds (16,787, not 1.679e+04)
+    figure, end, half = (",.0f",) * 3 if metric == "train_time_s" else (".4g", ".3g", ".2g")
     if math.isnan(centre.low):
-        return f"{mark}{centre.centre:.4g}"
+        return f"{mark}{centre.centre:{figure}}"
     if centre.geometric or not math.isclose(centre.centre - centre.low, centre.high - centre.centre):
         # On the log scale, or cut at the metric's range: not centre ± a half-width, whose end would read past it
-        return f"{mark}{centre.centre:.4g} ({centre.low:.3g}–{centre.high:.3g})"
-    return f"{centre.centre:.4g} ± {(centre.high - centre.low) / 2:.2g}"
+        return f"{mark}{centre.centre:{figure}} ({centre.low:{end}}–{centre.high:{end}})"
+    return f"{centre.centre:{figure}} ± {(centre.high - centre.low) / 2:{half}}"
 
 
 def subsets_of(runs: pd.DataFrame) -> list[str]:

@@ -312,14 +312,13 @@ def against_lines(compared: pd.DataFrame, name: str) -> list[str]:
     is neither inside nor outside: those are counted apart, and named where the two ratios differ as
     the tables print them (3 digits)."""
     held, with_ci = int(compared.verdict_held.sum()), compared.inside_other_ci.notna()
+    moved = ~with_ci & pd.Series([number(a) != number(b) for a, b in zip(compared.ratio, compared.ratio_other)], index=compared.index)
     text = f"{held} of {len(compared)} contrasts keep the verdict they have in `{name}`"
     if with_ci.any():
         text += f"; {int(compared.inside_other_ci[with_ci].sum())} of {int(with_ci.sum())} ratios lie inside its 95% CI"
     if not with_ci.all():
-        same = sum(number(a) == number(b) for a, b in zip(compared.ratio[~with_ci], compared.ratio_other[~with_ci]))
-        text += f"; {int((~with_ci).sum())} have no CI there (one paired seed), and of those {same} have the same ratio to 3 digits"
+        text += f"; {int((~with_ci).sum())} have no CI there (one paired seed), and of those {int((~with_ci).sum() - moved.sum())} have the same ratio to 3 digits"
     lines = [text + "."]
-    moved = ~with_ci & pd.Series([number(a) != number(b) for a, b in zip(compared.ratio, compared.ratio_other)], index=compared.index)
     for row in compared[~compared.verdict_held | ~compared.inside_other_ci.fillna(True) | moved].itertuples():
         lines.append(f"`{row.A}` / `{row.B}`, {row.metric}: ratio {row.bound}{number(row.ratio)} here against {other_interval(row)} there; {row.verdict} here, {row.verdict_other} there.")
     return lines
