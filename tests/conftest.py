@@ -114,9 +114,10 @@ FORKSERVER.set_forkserver_preload(["conftest", "bench.run.app", "bench.evaluate"
 # theirs from a copy: MLflow's table creation (db.utils._initialize_tables) is replaced in the child
 # by SQLite's backup of a store made once per worker, all its tables and no experiment, so MLflow
 # then adds the Default experiment for the run's own folder as it does on a new store (checked: the
-# same tables, indexes, alembic version and experiments, in another order). The tests of a new store
-# itself (a quiet first run, two sweeps creating one store at once) start interpreters of their own,
-# which create theirs as a user's first run does.
+# same tables, indexes, alembic version and experiments, in another order). A test that starts
+# `python -m bench` in an interpreter of its own, and is not about a new store, puts a copy of that
+# store in the run's folder first (store_in). The tests of a new store itself (a quiet first run, two
+# sweeps creating one store at once, a first DDP run) create theirs as a user's first run does.
 @functools.cache
 def empty_store() -> str:
     from mlflow.tracking import MlflowClient
@@ -128,6 +129,13 @@ def empty_store() -> str:
     with sqlite3.connect(path) as store:
         store.execute("DELETE FROM experiments")  # its Default experiment names this folder
     return path
+
+
+def store_in(folder: Path) -> Path:
+    """`folder`, holding a copy of empty_store() as its mlflow.db (MLflow adds the Default experiment
+    on the first run, as on a new store)."""
+    shutil.copyfile(empty_store(), folder / "mlflow.db")
+    return folder
 
 
 def tables_from(template: str) -> None:

@@ -20,7 +20,7 @@ from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
 from bench.tracking import provenance
-from conftest import QUICK
+from conftest import QUICK, store_in
 
 ROOT = Path(__file__).resolve().parents[1]
 SWEEP_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
@@ -139,12 +139,13 @@ def test_only_code_a_run_imports_retrains_it(tmp_path):
     sweep skips the first's). After another change, reuse=any_code skips them too."""
     checkout, workdir = copy_checkout(tmp_path / "checkout", git=True), tmp_path / "work"
     workdir.mkdir()
+    store_in(workdir)
     sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=checkout, capture_output=True, text=True, check=True).stdout.strip()
     sweep = ["-m", "model=copylast,afa", "seed=0", *SWEEP_QUICK]
 
     first = bench(checkout, sweep, workdir)
     assert first.returncode == 0, first.stderr[-3000:]
-    assert first.stdout.splitlines()[0].endswith(f"from {sha}")  # a new database: nothing counted
+    assert first.stdout.splitlines()[0].endswith(f"from {sha}")  # an empty database: nothing counted
     old = job_runs(workdir)
     old_versions = {version_of(checkout, model) for model in ("copylast", "afa_prednet")}
     assert len(old) == 2 and {run.data.tags["code_version"] for run in old} == old_versions and len(old_versions) == 2
@@ -195,6 +196,7 @@ def test_an_unfinished_run_of_other_code_is_not_resumed(tmp_path):
     scratch (its metric history starts at the first step again)."""
     checkout, workdir = copy_checkout(tmp_path / "checkout"), tmp_path / "work"
     workdir.mkdir()
+    store_in(workdir)
     args = ["model=prednet", *QUICK]
     first = bench(checkout, args, workdir)
     assert first.returncode == 0, first.stderr[-3000:]

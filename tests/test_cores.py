@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import QUICK
+from conftest import QUICK, store_in
 from mlflow import MlflowClient
 
 from bench.errors import ConfigError
@@ -62,6 +62,7 @@ def test_a_run_beside_another_takes_its_share_and_says_why(workdir):
     threads=3 wins over the share."""
     machine = len(os.sched_getaffinity(0))
     env = {**os.environ, "OMP_NUM_THREADS": str(machine)}
+    store_in(workdir)
     with SharedCores(None):
         shared = subprocess.run([sys.executable, "-m", "bench", *QUICK, "tracking.uri=sqlite:///mlflow.db"], cwd=workdir, env=env, capture_output=True, text=True, timeout=300)
         fixed = subprocess.run([sys.executable, "-m", "bench", *QUICK, "seed=1", "threads=3", "tracking.uri=sqlite:///mlflow.db"], cwd=workdir, env=env, capture_output=True, text=True, timeout=300)

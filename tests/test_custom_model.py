@@ -12,7 +12,7 @@ import textwrap
 
 import pandas as pd
 
-from conftest import JOB_QUICK
+from conftest import JOB_QUICK, store_in
 
 MODEL = '''
 import torch
@@ -49,6 +49,7 @@ def test_a_model_from_a_folder_outside_the_package_trains_and_gets_its_report_ro
     (package / "conf" / "model" / "nextframe.yaml").write_text(textwrap.dedent(CONFIG))
     workdir = tmp_path / "work"
     workdir.mkdir()
+    store_in(workdir)
     quick = [arg for arg in JOB_QUICK if not arg.startswith("eval.")]
     command = [sys.executable, "-m", "bench", "-m", "model=nextframe,copylast", f"hydra.searchpath=[file://{package}/conf]", *quick]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(package), os.environ.get("PYTHONPATH", "")])}

@@ -14,7 +14,7 @@ from mlflow.tracking import MlflowClient
 
 from bench.errors import ConfigError
 from bench.run import ranks
-from conftest import JOB_QUICK, QUICK, run_cli
+from conftest import JOB_QUICK, QUICK, run_cli, store_in
 
 pytestmark = pytest.mark.xdist_group("test_ddp")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
 
@@ -126,7 +126,8 @@ def test_a_rank_never_takes_another_launchs_plan_and_waits_for_rank_zero_bounded
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    """The run the kill tests below resume, trained by Lightning's launcher without a kill."""
+    """The run the kill tests below resume, trained by Lightning's launcher without a kill (a first
+    run: its ranks start on a new store)."""
     folder = tmp_path_factory.mktemp("uninterrupted")
     result = subprocess.run([sys.executable, "-m", "bench", "model=afa", *EPOCHS, *DDP], cwd=folder, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -153,7 +154,7 @@ def test_ddp_trains_one_run_that_rank_zero_logs_resumes_and_scores_once(workdir,
     without a kill. The test split is scored once, whole, by rank zero: bench.evaluate of the
     logged model in one process gives the same figures."""
     command = [sys.executable, "-m", "bench", "model=afa", *EPOCHS, *DDP]
-    process = started_until_its_first_checkpoint(command, workdir)
+    process = started_until_its_first_checkpoint(command, store_in(workdir))
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     deadline = time.monotonic() + 60  # rank 1 sees gloo's connection close and exits
@@ -193,7 +194,7 @@ def test_ddp_in_a_multirun_trains_each_job_once(workdir):
     LOCAL_RANK in the environment, after which the next job's fit would start no rank 1 and wait
     for it forever (bench.run.ranks.launching)."""
     command = [sys.executable, "-m", "bench", "-m", "model=afa", "seed=0,1", *JOB_QUICK, *DDP]
-    result = subprocess.run(command, cwd=workdir, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(command, cwd=store_in(workdir), capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     _, everything = runs(workdir)
     jobs = [run for run in everything if run.data.tags.get("sweep_parent") != "true"]
@@ -223,7 +224,7 @@ def test_a_torchrun_launch_killed_and_run_again_resumes_on_every_rank(workdir, u
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node=2", f"--master-port={port}", "-m", "bench", "model=afa", *EPOCHS, *DDP]
-    process = started_until_its_first_checkpoint(command, workdir)
+    process = started_until_its_first_checkpoint(command, store_in(workdir))
     kill_tree(process.pid)  # the agent and both ranks, as a node that goes away
     process.wait()
     client, (killed,) = runs(workdir)

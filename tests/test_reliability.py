@@ -18,7 +18,7 @@ from bench.run.app import prepare, task_of
 from bench.run.cores import SharedCores
 from bench.run.fitting import fit
 from bench.tracking import store as tracking
-from conftest import QUICK, run_cli
+from conftest import QUICK, run_cli, store_in
 
 # Three short epochs, so that a kill can land after a checkpoint and before the end.
 EPOCHS = [arg for arg in QUICK if not arg.startswith("trainer.max_epochs")] + ["trainer.max_epochs=3"]
@@ -58,7 +58,7 @@ def test_kill_9_then_rerun_resumes_into_the_same_run(workdir, tmp_path_factory):
     assert reference.returncode == 0, reference.stderr[-2000:]
     expected = runs(reference_dir)[0].data.metrics["test/mse"]
 
-    process = subprocess.Popen([sys.executable, "-m", "bench", "model=afa", *EPOCHS], cwd=workdir,
+    process = subprocess.Popen([sys.executable, "-m", "bench", "model=afa", *EPOCHS], cwd=store_in(workdir),
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     deadline = time.monotonic() + 120
     while not list(workdir.glob("checkpoints/*/last.ckpt")) and time.monotonic() < deadline:
@@ -166,6 +166,7 @@ def test_sigterm_ends_a_sweep_as_an_interrupt_and_its_parent_run_killed(workdir)
             assert process.poll() is None and time.monotonic() < deadline, f"{what}: " + "".join(log.read_text()[-2000:] for log in logs if log.exists())
             time.sleep(0.2)
 
+    store_in(workdir)
     first, joblib = start(logs[0], command), start(logs[2], in_workers)
     wait_until("the first sweep's job trains", lambda: "epoch 1/" in logs[0].read_text(), first)
     second = start(logs[1], command)

@@ -13,7 +13,7 @@ from bench import sweep
 from bench.config.paths import config_dir
 from bench.config.presets import normalise_preset
 from bench.tracking import selection
-from conftest import QUICK, run_cli
+from conftest import QUICK, run_cli, store_in
 
 pytestmark = pytest.mark.xdist_group("test_sweep")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
 
@@ -41,9 +41,9 @@ def results(workdir, sweep_id: str) -> pd.DataFrame:
 
 @pytest.fixture(scope="module")
 def parallel_sweep(tmp_path_factory):
-    """A preset's sweep of two AFA-PredNets, two jobs at a time, on a new database: (workdir, result).
+    """A preset's sweep of two AFA-PredNets, two jobs at a time, on an empty database: (workdir, result).
     `+experiment=gu_ablation` is a multirun by itself; its num_gu list is overridden here."""
-    workdir = tmp_path_factory.mktemp("sweep")
+    workdir = store_in(tmp_path_factory.mktemp("sweep"))
     args = ["+experiment=gu_ablation", "model.num_gu=1,2", "seed=0", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", *SWEEP_QUICK]
     return workdir, run_cli(args, workdir)
 
