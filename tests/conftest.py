@@ -27,6 +27,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from mlflow.utils import requirements_utils
 
 from bench.config import trainer_args  # noqa: F401 (registers trainer/lightning, which the composed configs start from)
 from bench.config.paths import config_dir
@@ -105,8 +106,16 @@ def make_cfg():
 # that skips only the imports. A sweep on a launcher that starts processes of its own (joblib's
 # loky workers hang when started from such a child; submitit, Ray) runs in a new interpreter, as
 # do the tests that kill a run or start sweeps side by side, so the real start stays covered too.
+# The fork server also imports what a run imports only once it runs (MLflow's SQL store, GitPython,
+# the sweep's report), and builds MLflow's map of installed packages that log_model checks the
+# model's requirements against (below; MLflow keeps it for the process): a quick afa run took
+# 3.7-4.1 CPU-s from such a server, 4.6-5.1 from one with the harness's imports only (3 each, beside
+# a study). A missing optional module (Ray's launcher) is skipped, as multiprocessing skips any.
 FORKSERVER = multiprocessing.get_context("forkserver")
-FORKSERVER.set_forkserver_preload(["conftest", "bench.run.app", "bench.evaluate"])
+RUN_IMPORTS = ["mlflow.store.tracking.sqlalchemy_store", "git", "bench.report.build", "mlflow.pyfunc.loaders", "mlflow.tracing.processor.base_mlflow",
+               "tabulate", "hydra_plugins.hydra_ray_launcher._config"]  # fmt: skip
+FORKSERVER.set_forkserver_preload(["conftest", "bench.run.app", "bench.evaluate", *RUN_IMPORTS])
+requirements_utils._init_packages_to_modules_map()  # here in every worker too (0.4 s), once
 
 
 # A run on a new SQLite store spends about 2.5 s of CPU on MLflow creating its tables (alembic's
