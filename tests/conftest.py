@@ -108,9 +108,9 @@ def make_cfg():
 # do the tests that kill a run or start sweeps side by side, so the real start stays covered too.
 # The fork server also imports what a run imports only once it runs (MLflow's SQL store, GitPython,
 # the sweep's report), and builds MLflow's map of installed packages that log_model checks the
-# model's requirements against (below; MLflow keeps it for the process): a quick afa run took
-# 3.7-4.1 CPU-s from such a server, 4.6-5.1 from one with the harness's imports only (3 each, beside
-# a study). A missing optional module (Ray's launcher) is skipped, as multiprocessing skips any.
+# model's requirements against (below; MLflow keeps it for the process): a quick afa run by run_cli
+# took 5.0-6.1 CPU-s from such a server, 6.0-6.6 from one with the harness's imports only (8 each,
+# beside a study). A missing optional module (Ray's launcher) is skipped, as multiprocessing skips any.
 FORKSERVER = multiprocessing.get_context("forkserver")
 RUN_IMPORTS = ["mlflow.store.tracking.sqlalchemy_store", "git", "bench.report.build", "mlflow.pyfunc.loaders", "mlflow.tracing.processor.base_mlflow",
                "tabulate", "hydra_plugins.hydra_ray_launcher._config"]  # fmt: skip
