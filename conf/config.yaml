@@ -16,6 +16,9 @@ force: false   # rerun a configuration that already has a FINISHED run
 reuse: same_code   # same_code: skip to (or resume) only a run of this code_version; any_code: any earlier run
 threads: null  # torch threads per run; null leaves torch's default (all cores)
 checkpoint_dir: checkpoints   # last/best checkpoints per config_hash; a killed run resumes from here
+tracking:   # besides the group's uri and experiment (conf/tracking/)
+  log_figures: true   # curves/error_curves.png, frames/predictions.png, frames/units.png
+  log_model: true     # the MLflow model that bench.evaluate, bench.control and the UI's model page load
 report:
   # The contrasts a sweep's report scores, paired by seed (bench.report): 'A / B' names two
   # configurations or parts of their names ('afa / prednet', 'num_gu=4 / num_gu=2', '* / copy-last').

@@ -55,7 +55,8 @@ def pytest_xdist_auto_num_workers(config):
     return len(os.sched_getaffinity(0)) + 1
 
 
-# A training short enough for tests: a few batches of the real default config.
+# A training short enough for tests: a few batches of the real default config, logging no figures
+# and no model (about 1 of a forked run's 4.4 CPU-s): a test that reads either adds LOGGED.
 QUICK = [
     "trainer.max_epochs=1",
     "trainer.limit_train_batches=4",
@@ -65,7 +66,10 @@ QUICK = [
     "data.num_sequences.train=128",
     "data.num_sequences.val=32",
     "data.num_sequences.test=64",
+    "tracking.log_figures=false",
+    "tracking.log_model=false",
 ]
+LOGGED = ["tracking.log_figures=true", "tracking.log_model=true"]  # the default's figures and model, after QUICK
 # One training batch and 32 test sequences per job: for the tests of where and how jobs run.
 JOB_QUICK = [*QUICK, "trainer.limit_train_batches=1", "data.num_sequences.test=32"]
 

@@ -20,7 +20,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from bench.tracking.uris import ui_url
-from conftest import MLFLOW_SERVER_ENV, QUICK, free_port, run_cli, unavailable
+from conftest import LOGGED, MLFLOW_SERVER_ENV, QUICK, free_port, run_cli, unavailable
 
 pytestmark = pytest.mark.xdist_group("test_browser")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
 
@@ -49,7 +49,7 @@ def browser():
 def ui(tmp_path_factory):
     """A finished afa run in a SQLite store, served by `mlflow server` on loopback: (url, run)."""
     workdir = tmp_path_factory.mktemp("ui")
-    result = run_cli(["model=afa", *QUICK], workdir)
+    result = run_cli(["model=afa", *QUICK, *LOGGED], workdir)
     assert result.returncode == 0, result.stderr[-3000:]
     uri = f"sqlite:///{workdir / 'mlflow.db'}"
     client = MlflowClient(uri)

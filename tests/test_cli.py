@@ -21,7 +21,7 @@ from bench.errors import ConfigError
 from bench.evaluate import apply_overrides
 from bench.run.app import prepare
 from bench.run.cores import SharedCores
-from conftest import QUICK, run_cli
+from conftest import LOGGED, QUICK, run_cli
 
 
 def only_run(workdir):
@@ -32,7 +32,7 @@ def only_run(workdir):
 
 
 def test_afa_run_logs_everything(workdir):
-    result = run_cli(["model=afa", "data=minimal", *QUICK], workdir)
+    result = run_cli(["model=afa", "data=minimal", *QUICK, *LOGGED], workdir)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "test/mse" in result.stdout and "mlflow ui --backend-store-uri sqlite:///" in result.stdout
     client, run = only_run(workdir)
@@ -94,6 +94,23 @@ def test_afa_run_logs_everything(workdir):
     tiny = [run.info.run_id, "data.height=1", "data.width=1", "data.seq_len=2", "eval.context=1", "eval.horizon=1"]  # one sequence: nothing to split
     tiny = run_cli(tiny, workdir, module="bench.evaluate")
     assert tiny.returncode == 2 and tiny.stderr.strip().splitlines()[-1].startswith("error: data.num_sequences."), tiny.stderr[-2000:]
+
+
+def test_a_run_without_figures_or_model_says_so_where_they_are_wanted(workdir):
+    """tracking.log_figures=false and tracking.log_model=false (QUICK's) log the metrics, the config
+    and the curves' CSVs, and no figure and no model; bench.evaluate then names the key in its one
+    line, and a rerun that wants the model says that the run it skips to has none."""
+    result = run_cli(["model=afa", *QUICK], workdir)
+    assert result.returncode == 0, result.stderr[-3000:]
+    client, run = only_run(workdir)
+    artifacts = {a.path for folder in ("", "curves", "frames") for a in client.list_artifacts(run.info.run_id, folder)}
+    assert artifacts == {"config.yaml", "curves", "curves/mse_t.csv", "curves/rollout_mse_h.csv"}
+    assert not run.outputs.model_outputs and run.data.params["tracking.log_model"] == "False" and "test/mse" in run.data.metrics
+    refused = run_cli([run.info.run_id], workdir, module="bench.evaluate")
+    assert refused.returncode == 2
+    assert refused.stderr.strip().splitlines()[-1] == f"error: run {run.info.run_id} has no logged model: it ran with tracking.log_model=false; retrain it with force=true tracking.log_model=true"
+    again = run_cli(["model=afa", *QUICK, "tracking.log_model=true"], workdir)
+    assert again.returncode == 0 and "it logged no model (it ran with tracking.log_model=false)" in again.stdout, again.stdout[-2000:]
 
 
 def test_an_evaluation_takes_threads_n_or_this_machines_share_not_the_trained_runs():
@@ -185,6 +202,7 @@ BAD_INPUTS = [
     (["tracking.uri=http://127.0.0.1:9"], "tracking.uri=http://127.0.0.1:9 is unreachable"),
     (["tracking.uri=file:./mlruns"], "tracking.uri=file:./mlruns is MLflow's retired file store: use tracking.uri=sqlite:///mlflow.db"),
     (["tracking.uri=./mlruns"], "tracking.uri=./mlruns is MLflow's retired file store"),
+    (["tracking.log_model=maybe"], "tracking.log_model='maybe' is invalid: use tracking.log_model=true or tracking.log_model=false"),
     (["data=linetracer", "data.cache_dir=/proc/bench-cache"], "data.cache_dir='/proc/bench-cache' is not a writable folder"),
     # trainer.*: the type from Lightning's signature, then Lightning's own checks of the value
     (["trainer.max_steps=abc"], "trainer.max_steps='abc' is invalid: use a whole number, or -1 for no limit"),

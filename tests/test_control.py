@@ -11,7 +11,7 @@ import pandas as pd
 import pybullet
 import pytest
 import torch
-from conftest import JOB_QUICK, QUICK, run_cli
+from conftest import JOB_QUICK, LOGGED, QUICK, run_cli
 from mlflow import MlflowClient
 
 from bench.config.components import build
@@ -126,7 +126,7 @@ def test_random_and_oracle_are_played_once_per_world_and_plan(minimal, make_cfg,
 
 
 def test_a_logged_model_plans_as_a_run_of_its_own(workdir, monkeypatch):
-    trained = run_cli(["model=afa", "data=minimal", *QUICK], workdir)
+    trained = run_cli(["model=afa", "data=minimal", *QUICK, *LOGGED], workdir)
     assert trained.returncode == 0, trained.stderr[-3000:]
     client = MlflowClient(f"sqlite:///{workdir / 'mlflow.db'}")  # absolute: MLflow caches a store by its URI
     (run,) = client.search_runs([client.get_experiment_by_name("bench").experiment_id])
@@ -190,7 +190,7 @@ def test_a_simulated_episode_starts_where_its_policy_left_it_and_is_put_back(mak
 def test_a_sweep_plans_with_each_jobs_model_once(workdir):
     """hydra.callbacks.control (the control_comparison preset's) plans after each job; a rerun of
     the sweep skips the trained runs and adds no control run; the sweep's report shows control/success."""
-    command = ["-m", "model=afa", "seed=0,1", *JOB_QUICK, "+hydra.callbacks.control._target_=bench.control.loop.ControlEachJob",
+    command = ["-m", "model=afa", "seed=0,1", *JOB_QUICK, *LOGGED, "+hydra.callbacks.control._target_=bench.control.loop.ControlEachJob",
                "+hydra.callbacks.control.overrides=['plan.episodes=2','plan.samples=8','plan.elites=2']"]  # fmt: skip
     first = run_cli(command, workdir)
     assert first.returncode == 0, first.stderr[-3000:]

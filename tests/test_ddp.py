@@ -14,7 +14,7 @@ from mlflow.tracking import MlflowClient
 
 from bench.errors import ConfigError
 from bench.run import ranks
-from conftest import JOB_QUICK, QUICK, run_cli, store_in
+from conftest import JOB_QUICK, LOGGED, QUICK, run_cli, store_in
 
 pytestmark = pytest.mark.xdist_group("test_ddp")  # its module fixtures are made once: one pytest-xdist worker runs the whole file
 
@@ -153,7 +153,7 @@ def test_ddp_trains_one_run_that_rank_zero_logs_resumes_and_scores_once(workdir,
     1 too, and the rerun resumes the one run on both ranks, to the test error of the run trained
     without a kill. The test split is scored once, whole, by rank zero: bench.evaluate of the
     logged model in one process gives the same figures."""
-    command = [sys.executable, "-m", "bench", "model=afa", *EPOCHS, *DDP]
+    command = [sys.executable, "-m", "bench", "model=afa", *EPOCHS, *DDP, *LOGGED]  # bench.evaluate loads its model
     process = started_until_its_first_checkpoint(command, store_in(workdir))
     os.kill(process.pid, signal.SIGKILL)
     process.wait()

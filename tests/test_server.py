@@ -22,7 +22,7 @@ from bench.config.paths import config_dir
 from bench.run.app import prepare
 from bench.errors import ConfigError
 from bench.tracking.uris import check_uri
-from conftest import JOB_QUICK, PG_PASSWORD, SECRET, free_port, rest, run_cli, sweep_on_server
+from conftest import JOB_QUICK, LOGGED, PG_PASSWORD, SECRET, free_port, rest, run_cli, sweep_on_server
 
 pytestmark = pytest.mark.xdist_group("server")  # the session's PostgreSQL and MLflow server: one worker starts them for this file and test_clusters.py
 
@@ -33,7 +33,7 @@ def server_sweep(server, tmp_path_factory):
     url, _ = server
     workdir = tmp_path_factory.mktemp("server-sweep")
     env = {"MLFLOW_TRACKING_URI": url, "MLFLOW_TRACKING_USERNAME": "alice", "MLFLOW_TRACKING_PASSWORD": SECRET}
-    args = ["-m", "tracking=server", "model=afa", "model.num_gu=1,2", "seed=0", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", *JOB_QUICK]
+    args = ["-m", "tracking=server", "model=afa", "model.num_gu=1,2", "seed=0", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", *JOB_QUICK, *LOGGED]
     started = time.perf_counter()
     result = run_cli(args, workdir, timeout=300, env=env)
     return workdir, result, time.perf_counter() - started

@@ -28,6 +28,7 @@ from bench.run.cores import SharedCores
 from bench.run.fitting import fit, fit_and_evaluate, print_results
 from bench.run.metrics import Evaluation
 from bench.run.task import PredictionTask
+from bench.tracking import lineage
 from bench.tracking.provenance import code_changed, code_of, run_modules, same_code, source_tags
 from bench.tracking.store import RetryingClient, ensure_experiment, latest_run, log_config
 from bench.tracking.uris import check_uri, where_to_view
@@ -56,6 +57,9 @@ def prepare(cfg: DictConfig):
     the settings that involve several (check_settings); only then the data is generated (or read
     from its cache), and MLflow is not touched at all."""
     check_uri(cfg.tracking.uri)
+    for key in ("log_figures", "log_model"):
+        if not isinstance(cfg.tracking[key], bool):
+            raise ConfigError(f"tracking.{key}={cfg.tracking[key]!r} is invalid: use tracking.{key}=true or tracking.{key}=false")
     trainer_args.check(cfg.trainer)
     if note := trainer_args.precision_note(cfg.trainer):
         log.warning(note)
@@ -136,9 +140,11 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
         before = previous.data.tags.get("torch_threads")
         threads = f"; it ran with {before} torch threads, this run would use {tags['torch_threads']}" if before and before != tags["torch_threads"] else ""
         code = "" if same_code(previous, tags["code_version"]) else f", of other code, accepted by reuse=any_code: it ran {code_of(previous)}, this is code_version {tags['code_version']}"
+        # tracking.* is not in config_hash: a run that logged no model is still this configuration's run
+        model = "; it logged no model (it ran with tracking.log_model=false)" if cfg.tracking.log_model and lineage.logged_model_uri(previous) is None else ""
         print(
             f"skipped: config_hash {tags['config_hash']} already has FINISHED run {previous.info.run_id} "
-            f"(force=true reruns it{threads}){code}; view it: {where_to_view(uri, experiment_id, previous.info.run_id)}",
+            f"(force=true reruns it{threads}){code}{model}; view it: {where_to_view(uri, experiment_id, previous.info.run_id)}",
             flush=True,
         )
         return previous.data.metrics

@@ -87,8 +87,9 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     scalars.update({"perf/train_seq_per_s": throughput.per_second * processes, "train_time_s": train_seconds})
     log_results(client, run_id, scalars, curves)
     client.set_tag(run_id, "torch_threads", ",".join(map(str, sorted(cores.used))))  # more than one if runs beside it came or went
-    log_artifacts(client, run_id, task.model, datamodule, curves)
-    lineage.log_model(cfg.tracking.uri, client.get_run(run_id), task.model, datamodule, resolved_config(cfg))  # after the metrics, which it links
+    log_artifacts(client, run_id, task.model, datamodule, curves, with_figures=cfg.tracking.log_figures)
+    if cfg.tracking.log_model:
+        lineage.log_model(cfg.tracking.uri, client.get_run(run_id), task.model, datamodule, resolved_config(cfg))  # after the metrics, which it links
     return scalars
 
 
@@ -142,14 +143,21 @@ def log_deviations(client: RetryingClient, run_id: str, model, datamodule) -> No
         client.log_batch(run_id, params=[Param(key, note[:6000]) for key, note in notes])
 
 
-def log_artifacts(client: RetryingClient, run_id: str, model, datamodule, curves: dict[str, list[float]]) -> None:
-    import matplotlib.pyplot as plt
+def log_artifacts(client: RetryingClient, run_id: str, model, datamodule, curves: dict[str, list[float]], with_figures: bool = True) -> None:
+    """The per-step curves as CSV, and the run's figures unless with_figures=False (tracking.log_figures)."""
     import pandas as pd
 
     table = pd.DataFrame({"t": range(1, len(curves["test/mse_t"]) + 1), "mse": curves["test/mse_t"], "copylast_mse": curves["baseline/copylast_mse_t"]})
     client.log_text(run_id, table.to_csv(index=False), "curves/mse_t.csv")
     rollout = pd.DataFrame({"h": range(1, len(curves["rollout/mse_h"]) + 1), "mse": curves["rollout/mse_h"]})
     client.log_text(run_id, rollout.to_csv(index=False), "curves/rollout_mse_h.csv")
+    if with_figures:
+        log_figures(client, run_id, model, datamodule, curves)
+
+
+def log_figures(client: RetryingClient, run_id: str, model, datamodule, curves: dict[str, list[float]]) -> None:
+    import matplotlib.pyplot as plt
+
     examples = datamodule.example_sequences()
     for name, figure in (
         ("curves/error_curves.png", figures.error_curves(curves)),
