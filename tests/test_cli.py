@@ -99,7 +99,8 @@ def test_afa_run_logs_everything(workdir):
 def test_a_run_without_figures_or_model_says_so_where_they_are_wanted(workdir):
     """tracking.log_figures=false and tracking.log_model=false (QUICK's) log the metrics, the config
     and the curves' CSVs, and no figure and no model; bench.evaluate then names the key in its one
-    line, and a rerun that wants the model says that the run it skips to has none."""
+    line, and a rerun that wants the model says that the run it skips to has none, until force=true
+    trains one that has it."""
     result = run_cli(["model=afa", *QUICK], workdir)
     assert result.returncode == 0, result.stderr[-3000:]
     client, run = only_run(workdir)
@@ -110,7 +111,13 @@ def test_a_run_without_figures_or_model_says_so_where_they_are_wanted(workdir):
     assert refused.returncode == 2
     assert refused.stderr.strip().splitlines()[-1] == f"error: run {run.info.run_id} has no logged model: it ran with tracking.log_model=false; retrain it with force=true tracking.log_model=true"
     again = run_cli(["model=afa", *QUICK, "tracking.log_model=true"], workdir)
-    assert again.returncode == 0 and "it logged no model (it ran with tracking.log_model=false)" in again.stdout, again.stdout[-2000:]
+    assert again.returncode == 0 and "it has no logged model (it ran with tracking.log_model=false)" in again.stdout, again.stdout[-2000:]
+    retrained = run_cli(["model=afa", *QUICK, "tracking.log_model=true", "force=true"], workdir)  # as the line says
+    assert retrained.returncode == 0, retrained.stderr[-3000:]
+    (newest, _) = client.search_runs([run.info.experiment_id], order_by=["attributes.start_time DESC"])
+    assert newest.outputs.model_outputs and newest.info.run_id != run.info.run_id
+    skipped = run_cli(["model=afa", *QUICK, "tracking.log_model=true"], workdir)
+    assert f"already has FINISHED run {newest.info.run_id}" in skipped.stdout and "no logged model" not in skipped.stdout, skipped.stdout[-2000:]
 
 
 def test_an_evaluation_takes_threads_n_or_this_machines_share_not_the_trained_runs():
