@@ -56,7 +56,7 @@ def pytest_xdist_auto_num_workers(config):
 
 
 # A training short enough for tests: a few batches of the real default config, logging no figures
-# and no model (about 1 of a forked run's 4.4 CPU-s): a test that reads either adds LOGGED.
+# and no model (0.88 of a forked afa run's 3.52 CPU-s): a test that reads either adds LOGGED.
 QUICK = [
     "trainer.max_epochs=1",
     "trainer.limit_train_batches=4",
