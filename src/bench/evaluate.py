@@ -67,7 +67,7 @@ def load_logged(run_id: str, uri: str, overrides: list[str]):
     except MlflowException:
         raise ConfigError(f"RUN_ID={run_id}: no such run at {redact(uri)}: copy the id from the run's page, or point --tracking-uri at its store") from None
     model_uri = lineage.logged_model_uri(source)
-    if model_uri is None and source.data.params.get("tracking.log_model") == "False":
+    if model_uri is None and lineage.model_left_out(source):
         raise ConfigError(f"run {run_id} has no logged model: it ran with tracking.log_model=false; retrain it with force=true tracking.log_model=true")
     if model_uri is None:
         raise ConfigError(f"run {run_id} has no logged model (it was trained before bench logged models, or did not finish): retrain it with force=true")

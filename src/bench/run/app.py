@@ -28,6 +28,7 @@ from bench.run.cores import SharedCores
 from bench.run.fitting import fit, fit_and_evaluate, print_results
 from bench.run.metrics import Evaluation
 from bench.run.task import PredictionTask
+from bench.tracking import lineage
 from bench.tracking.provenance import code_changed, code_of, run_modules, same_code, source_tags
 from bench.tracking.store import RetryingClient, ensure_experiment, latest_run, log_config
 from bench.tracking.uris import check_uri, where_to_view
@@ -140,7 +141,7 @@ def train_locked(cfg, datamodule, task, client: RetryingClient, experiment_id: s
         threads = f"; it ran with {before} torch threads, this run would use {tags['torch_threads']}" if before and before != tags["torch_threads"] else ""
         code = "" if same_code(previous, tags["code_version"]) else f", of other code, accepted by reuse=any_code: it ran {code_of(previous)}, this is code_version {tags['code_version']}"
         # tracking.* is not in config_hash: a run that logged no model is still this configuration's run
-        model = "; it has no logged model (it ran with tracking.log_model=false)" if cfg.tracking.log_model and previous.data.params.get("tracking.log_model") == "False" else ""
+        model = "; it has no logged model (it ran with tracking.log_model=false)" if cfg.tracking.log_model and lineage.model_left_out(previous) else ""
         print(
             f"skipped: config_hash {tags['config_hash']} already has FINISHED run {previous.info.run_id} "
             f"(force=true reruns it{threads}){code}{model}; view it: {where_to_view(uri, experiment_id, previous.info.run_id)}",

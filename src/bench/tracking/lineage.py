@@ -81,3 +81,8 @@ def logged_model_uri(run) -> str | None:
     outputs = run.outputs
     models = outputs.model_outputs if outputs else []
     return f"models:/{models[-1].model_id}" if models else None
+
+
+def model_left_out(run) -> bool:
+    """Whether MLflow run `run` was trained with tracking.log_model=false (its param, as logged)."""
+    return run.data.params.get("tracking.log_model") == "False"
