@@ -20,7 +20,7 @@ from omegaconf import OmegaConf
 from bench.errors import ConfigError
 from bench.evaluate import apply_overrides
 from bench.run.app import prepare
-from bench.run.cores import SharedCores
+from bench.run.cores import DEFAULT_THREADS, SharedCores
 from conftest import LOGGED, QUICK, run_cli
 
 
@@ -88,6 +88,7 @@ def test_afa_run_logs_everything(workdir):
     (evaluated,) = client.search_runs([run.info.experiment_id], f"tags.evaluates_run = '{run.info.run_id}'")
     assert evaluated.data.params["data.seed"] == "7" and evaluated.data.tags["data_hash"] != tags["data_hash"]
     assert "bench runs on this machine" in evaluated.data.tags["torch_threads_why"]
+    assert max(map(int, evaluated.data.tags["torch_threads"].split(","))) <= max(1, DEFAULT_THREADS // 2)
     assert "config_hash" not in evaluated.data.tags and evaluated.data.metrics["test/mse"] > 0
     refused = run_cli([run.info.run_id, "model.num_gu=4"], workdir, module="bench.evaluate")
     assert refused.returncode == 2 and refused.stderr.strip().splitlines()[-1].startswith("error: 'model.num_gu=4': only KEY=VALUE overrides of data.* and eval.*")

@@ -102,7 +102,7 @@ def evaluate(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
             task.eval()
             scalars, curves = test(trainer, task, datamodule)
             log_results(client, run_id_new, scalars, curves)
-            client.set_tag(run_id_new, "torch_threads", ",".join(map(str, sorted(cores.used))))  # more than one if runs beside it came or went
+            client.set_tag(run_id_new, "torch_threads", cores.used_tag)
             log_artifacts(client, run_id_new, model, datamodule, curves)
         except BaseException:
             client.set_terminated(run_id_new, "FAILED")

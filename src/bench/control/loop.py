@@ -205,7 +205,7 @@ def control(run_id: str, overrides: list[str], uri: str) -> dict[str, float]:
         known = source.data.tags
         tags = {key: known[key] for key in ("model", "data", "seed") if key in known}
         tags |= {**source_tags(("bench.control.loop", *run_modules(cfg)[1:])), "controls_run": run_id, "evaluated_model": model_uri, "distance_unit": datamodule.distance_unit, "control_references": entry}
-        tags |= {"torch_threads": ",".join(map(str, sorted(cores.used))), "torch_threads_why": cores.why}
+        tags |= {"torch_threads": cores.used_tag, "torch_threads_why": cores.why}
         new_id = client.create_run(source.info.experiment_id, run_name=f"control-{source.info.run_name}", tags=tags).info.run_id
         try:
             log_config(client, new_id, OmegaConf.merge(cfg, {"plan": plan}))

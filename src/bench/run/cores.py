@@ -119,6 +119,11 @@ class SharedCores(L.Callback):
         os.close(self.fd)
 
     @property
+    def used_tag(self) -> str:
+        """The `torch_threads` tag: every count the run took, more than one if runs beside it came or went."""
+        return ",".join(map(str, sorted(self.used)))
+
+    @property
     def why(self) -> str:
         if self.fixed:
             return f"threads={self.fixed}"

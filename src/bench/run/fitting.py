@@ -86,7 +86,7 @@ def fit_and_evaluate(cfg, datamodule, task: PredictionTask, client: RetryingClie
     # every rank trains on its own share of each step's batches: the run's rate is the sum over ranks
     scalars.update({"perf/train_seq_per_s": throughput.per_second * processes, "train_time_s": train_seconds})
     log_results(client, run_id, scalars, curves)
-    client.set_tag(run_id, "torch_threads", ",".join(map(str, sorted(cores.used))))  # more than one if runs beside it came or went
+    client.set_tag(run_id, "torch_threads", cores.used_tag)
     log_artifacts(client, run_id, task.model, datamodule, curves, with_figures=cfg.tracking.log_figures)
     if cfg.tracking.log_model:
         lineage.log_model(cfg.tracking.uri, client.get_run(run_id), task.model, datamodule, resolved_config(cfg))  # after the metrics, which it links
