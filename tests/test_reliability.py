@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pandas as pd
 import pytest
 import torch
+from filelock import FileLock
 from lightning.pytorch.callbacks import Timer
 from mlflow.tracking import MlflowClient
 
@@ -18,7 +21,7 @@ from bench.run.app import prepare, task_of
 from bench.run.cores import SharedCores
 from bench.run.fitting import fit
 from bench.tracking import store as tracking
-from conftest import QUICK, run_cli, store_in
+from conftest import JOB_QUICK, QUICK, run_cli, store_in
 
 # Three short epochs, so that a kill can land after a checkpoint and before the end.
 EPOCHS = [arg for arg in QUICK if not arg.startswith("trainer.max_epochs")] + ["trainer.max_epochs=3"]
@@ -181,6 +184,40 @@ def test_sigterm_ends_a_sweep_as_an_interrupt_and_its_parent_run_killed(workdir)
     assert len(parents) == 3 and all(run.info.status == "KILLED" for run in parents), [run.info.status for run in parents]
     assert sorted(jobs) == ["afa", "prednet"] and {name: run.info.status for name, run in jobs.items()} == {"afa": "FAILED", "prednet": "FAILED"}
     assert f"marked FAILED what its stopped workers were training: run {jobs['afa'].info.run_id}\n" in logs[2].read_text()
+
+
+def test_the_next_sweep_ends_a_sweep_killed_by_kill_9_and_leaves_a_live_one(workdir):
+    """kill -9 (the OOM killer, a restart) runs no handler: the sweep's parent run stayed RUNNING for
+    good, and so did its job's run unless that configuration was run again. The next sweep on this
+    machine finds the dead sweep's lock free: it marks the parent KILLED and the run FAILED, and
+    leaves RUNNING a sweep whose lock a live process holds (here this test)."""
+    long = [arg for arg in JOB_QUICK if not arg.startswith("trainer.max_epochs")] + ["trainer.max_epochs=100000", "train.patience=null"]
+    log = workdir / "dead.log"
+    with open(log, "w") as handle:
+        dead = subprocess.Popen([sys.executable, "-m", "bench", "-m", "model=prednet", "seed=0", *long], cwd=store_in(workdir), stdout=handle, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 240
+    while "epoch 1/" not in log.read_text():
+        assert dead.poll() is None and time.monotonic() < deadline, log.read_text()[-2000:]
+        time.sleep(0.2)
+    os.kill(dead.pid, signal.SIGKILL)
+    dead.wait()
+    (parent,) = [run for run in runs(workdir) if run.data.tags.get("sweep_parent") == "true"]
+    (job,) = [run for run in runs(workdir) if run.data.tags.get("sweep_parent") != "true"]
+    assert parent.info.status == job.info.status == "RUNNING" and Path(parent.data.tags["sweep_lock"]).is_file()
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{workdir / 'mlflow.db'}")
+    held = workdir / "checkpoints" / "sweeps" / "live.lock"
+    live_tags = {"sweep_parent": "true", "sweep_id": "live", "sweep_lock": str(held), "sweep_host": socket.gethostname(), "sweep_workers": "local"}
+    live = client.create_run(parent.info.experiment_id, run_name="live", tags=live_tags).info.run_id
+    with FileLock(held, fallback_to_soft=False):
+        after = run_cli(["-m", "model=copylast", "seed=0", *JOB_QUICK], workdir)
+    assert after.returncode == 0, after.stderr[-3000:]
+    line = f"  marked KILLED sweep {parent.data.tags['sweep_id']}, whose process died without ending it, and FAILED what it was training: run {job.info.run_id}\n"
+    assert line in after.stdout and "sweep live" not in after.stdout
+    status = {run.info.run_id: run.info.status for run in runs(workdir)}
+    assert (status.pop(parent.info.run_id), status.pop(job.info.run_id), status.pop(live)) == ("KILLED", "FAILED", "RUNNING")
+    assert set(status.values()) == {"FINISHED"}  # the new sweep and its copylast job
+    assert not Path(parent.data.tags["sweep_lock"]).exists() and sorted(path.name for path in held.parent.iterdir()) == ["live.lock"]
 
 
 def test_database_is_locked_is_retried_once_at_the_outermost_call(monkeypatch):

@@ -24,6 +24,7 @@ import os
 import secrets
 import shlex
 import signal
+import socket
 import sys
 import threading
 import time
@@ -178,6 +179,37 @@ def fail_orphans(client: RetryingClient, experiment_id: str, sweep_id: str, wait
     return failed
 
 
+def end_dead_sweeps(client: RetryingClient, experiment_id: str) -> list[tuple[str, list[str]]]:
+    """Mark KILLED the parent runs that sweeps on this machine left RUNNING when their process died
+    with no handler run (kill -9, the OOM killer, a restart): the kernel has dropped each one's
+    sweep lock. A dead sweep with local workers (basic, joblib) also has the runs it was training
+    FAILED, as `abandon` fails them; a SLURM or Ray sweep's jobs may go on without it and are left
+    as they are. Returns each ended sweep's id with the runs failed."""
+    host = socket.gethostname()  # a lock is judged only where it was taken: flock over a network filesystem may not be seen
+    found = client.search_runs([experiment_id], f"tags.sweep_parent = 'true' and attributes.status = 'RUNNING' and tags.sweep_host = '{host}'")
+    ended = []
+    for parent in found:
+        path = Path(parent.data.tags.get("sweep_lock", ""))
+        if not path.is_file():
+            continue  # its folder is gone, or not on this machine: it cannot be judged
+        lock = FileLock(path, fallback_to_soft=False)
+        try:
+            lock.acquire(blocking=False)
+        except Timeout:
+            continue  # its process is alive
+        try:
+            if client.get_run(parent.info.run_id).info.status != "RUNNING":
+                continue  # it ended as the lock was taken
+            client.set_terminated(parent.info.run_id, "KILLED")
+            path.unlink(missing_ok=True)
+            sweep_id = parent.data.tags["sweep_id"]
+            local = parent.data.tags.get("sweep_workers") == "local"
+            ended.append((sweep_id, fail_orphans(client, experiment_id, sweep_id, wait_s=0) if local else []))
+        finally:
+            lock.release()
+    return ended
+
+
 class SweepCallback(Callback):
     """One MLflow parent run per multirun, its report when the last job ends, and a non-zero exit
     listing the jobs that failed."""
@@ -190,6 +222,11 @@ class SweepCallback(Callback):
         preset = config.hydra.runtime.choices.get("experiment")
         # the random part keeps two sweeps started in the same second apart (runs, report folders)
         self.sweep_id = f"{preset or 'sweep'}-{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(2)}"
+        launcher = str(config.hydra.launcher.get("_target_", ""))
+        # joblib's workers run on this machine and die with the sweep; a SLURM or Ray job may outlive it, still training
+        self.local_workers = "joblib" in launcher
+        # held until the sweep ends, or dropped by the kernel when its process dies: how a later sweep tells a dead one
+        self.lock = FileLock(Path(config.checkpoint_dir).resolve() / "sweeps" / f"{self.sweep_id}.lock", fallback_to_soft=False)
         tags = {
             "sweep_id": self.sweep_id,
             "sweep_parent": "true",
@@ -197,6 +234,9 @@ class SweepCallback(Callback):
             **source_tags(),  # git_sha among them
             **({"preset": preset} if preset else {}),
             **({selection.CONTRASTS_TAG: json.dumps(list(config.report.contrasts))} if OmegaConf.select(config, "report.contrasts") else {}),
+            "sweep_lock": self.lock.lock_file,
+            "sweep_host": socket.gethostname(),
+            "sweep_workers": "local" if self.local_workers or launcher.endswith(".BasicLauncher") else "remote",
         }
         first = f"sweep {self.sweep_id} from {tags['git_sha']}"
         notes = ["UNCOMMITTED changes to code or config; every run is tagged git_dirty=true"] if tags.get("git_dirty") == "true" else []
@@ -209,15 +249,27 @@ class SweepCallback(Callback):
             notes += list(filter(None, [code_note(config)]))  # reads MLflow, but creates nothing
             print(": ".join([first, "; ".join(notes)]) if notes else first, flush=True)  # the first line, before MLflow's
             self.experiment_id = ensure_experiment(uri, config.tracking.experiment)  # creates the database, once, here
-            self.parent_id = RetryingClient(uri).create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
+            Path(self.lock.lock_file).parent.mkdir(parents=True, exist_ok=True)
+            self.lock.acquire()  # before the parent run exists: no sweep sees it RUNNING with a free lock
+            client = RetryingClient(uri)
+            self.parent_id = client.create_run(self.experiment_id, run_name=self.sweep_id, tags=tags).info.run_id
+            for sweep_id, failed in end_dead_sweeps(client, self.experiment_id):
+                print(f"  marked KILLED sweep {sweep_id}, whose process died without ending it" + (f", and FAILED what it was training: run {', '.join(failed)}" if failed else ""), flush=True)
         os.environ[SWEEP_ID], os.environ[PARENT_RUN_ID] = self.sweep_id, self.parent_id
-        # joblib's workers run on this machine and die with the sweep; a SLURM or Ray job may outlive it, still training
-        self.local_workers = "joblib" in str(config.hydra.launcher.get("_target_", ""))
         atexit.register(self.abandon, uri)  # an interrupted sweep never reaches on_multirun_end, which unregisters it
         terminate_as_interrupt()
         print(f"  parent run: {where_to_view(uri, self.experiment_id, self.parent_id)}", flush=True)
         print(f"  its runs: {ui_url(uri, self.experiment_id)} (search tags.sweep_id = '{self.sweep_id}')", flush=True)
         print(f"  the report goes to {Path(self.reports_dir) / self.sweep_id}/", flush=True)
+
+    def __getstate__(self) -> dict:
+        """joblib's launcher sends the callbacks to its workers: the lock stays in the sweep's process."""
+        return {key: value for key, value in self.__dict__.items() if key != "lock"}
+
+    def unlock(self) -> None:
+        """The sweep has ended its parent run: its lock (and the lock's file) can go."""
+        self.lock.release()
+        Path(self.lock.lock_file).unlink(missing_ok=True)
 
     def abandon(self, uri: str) -> None:
         """At exit without on_multirun_end (^C, SIGTERM, an exception out of the launcher): the
@@ -226,6 +278,7 @@ class SweepCallback(Callback):
         here, as a job's run in this process is by its own handler."""
         client = RetryingClient(uri)
         client.set_terminated(self.parent_id, "KILLED")
+        self.unlock()
         if self.local_workers and (failed := fail_orphans(client, self.experiment_id, self.sweep_id)):
             print(f"sweep {self.sweep_id}: marked FAILED what its stopped workers were training: run {', '.join(failed)}", file=sys.stderr, flush=True)
 
@@ -240,6 +293,7 @@ class SweepCallback(Callback):
         jobs = jobs[jobs.run_id != self.parent_id]
         failed = jobs[jobs.status != "FINISHED"]
         client.set_terminated(self.parent_id, "FINISHED" if folder and not len(failed) else "FAILED")
+        self.unlock()
         if len(failed):
             failed = failed.assign(
                 job=pd.to_numeric(selection.column(failed, "tags.sweep_job")).fillna(0),
